@@ -1,0 +1,153 @@
+"""Data passed between the pipeline's stages: numpy in, dataclasses out."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from .camera import RigidTransform
+
+
+@dataclass
+class Segmentation:
+    """Instance masks of one image.
+
+    Attributes
+    ----------
+    masks : (N, H, W) bool
+    scores : (N,) float32, confidence in [0, 1]
+    boxes : (N, 4) float32, ``[x0, y0, x1, y1]`` pixels, inclusive-exclusive
+    """
+
+    masks: np.ndarray
+    scores: np.ndarray
+    boxes: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.masks = np.asarray(self.masks, dtype=bool)
+        if self.masks.ndim != 3:
+            raise ValueError(f'masks must be (N, H, W), got shape {self.masks.shape}')
+        n = len(self.masks)
+        self.scores = np.asarray(self.scores, dtype=np.float32).reshape(n)
+        self.boxes = np.asarray(self.boxes, dtype=np.float32).reshape(n, 4)
+
+    def __len__(self) -> int:
+        return len(self.masks)
+
+    @classmethod
+    def empty(cls, shape: tuple[int, int]) -> 'Segmentation':
+        return cls(np.zeros((0, *shape), bool), np.zeros(0, np.float32),
+                   np.zeros((0, 4), np.float32))
+
+    @classmethod
+    def from_masks(cls, masks: np.ndarray, scores: np.ndarray | None = None) -> 'Segmentation':
+        """Build from masks alone; boxes are the masks' bounding boxes."""
+        masks = np.asarray(masks, dtype=bool)
+        if masks.ndim != 3:
+            raise ValueError(f'masks must be (N, H, W), got shape {masks.shape}')
+        boxes = np.zeros((len(masks), 4), np.float32)
+        for i, m in enumerate(masks):
+            ys, xs = np.nonzero(m)
+            if len(xs):
+                boxes[i] = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+        if scores is None:
+            scores = np.ones(len(masks), np.float32)
+        return cls(masks, scores, boxes)
+
+    @classmethod
+    def from_label_image(cls, labels: np.ndarray) -> 'Segmentation':
+        """Build from an (H, W) integer label image, 0 = background."""
+        ids = [i for i in np.unique(labels) if i > 0]
+        masks = np.stack([labels == i for i in ids]) if ids else np.zeros((0, *labels.shape), bool)
+        return cls.from_masks(masks)
+
+
+class RejectReason(str, Enum):
+    """Why a candidate was not accepted."""
+
+    SMALL_MASK = 'small_mask'
+    LOW_VALID_DEPTH = 'low_valid_depth'
+    NO_GRASP_POINT = 'no_grasp_point'
+    NEAR_EDGE = 'near_mask_edge'
+    DEGENERATE_FIT = 'degenerate_plane_fit'
+    OUTSIDE_WORKSPACE = 'outside_workspace'
+    TILT = 'approach_tilt'
+    ON_BIN = 'on_bin'
+    SEAL = 'suction_seal'
+
+
+@dataclass
+class GraspCandidate:
+    """One suction grasp on one segmented object.
+
+    Attributes
+    ----------
+    instance : int
+        Index of the object's mask in the frame's :class:`Segmentation`.
+    pixel : (2,) float64
+        Grasp pixel ``(u, v)`` in the colour image.
+    position_camera : (3,) float64, metres, camera optical frame
+    normal_camera : (3,) float64, unit outward surface normal (towards the camera)
+    pose_camera : RigidTransform
+        Grasp frame in the camera frame: origin on the surface, +Z the approach
+        direction (into the surface, minus the normal), +X the object's major axis
+        projected on the tangent plane.
+    pose_base : RigidTransform
+        The same pose in the base frame.
+    score : float
+        Ranking score: the grasp point's height in the base frame (m).
+    reason : RejectReason or None
+        None for an accepted candidate.
+    detail : str
+        Human-readable detail of the rejection (the measured value).
+    """
+
+    instance: int
+    pixel: np.ndarray
+    position_camera: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    normal_camera: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    pose_camera: RigidTransform | None = None
+    pose_base: RigidTransform | None = None
+    score: float = float('-inf')
+    reason: RejectReason | None = None
+    detail: str = ''
+    mask_area_px: int = 0
+
+    @property
+    def accepted(self) -> bool:
+        return self.reason is None
+
+    def to_dict(self, *, target: str = 'base') -> dict:
+        """JSON-ready dict; ``target`` 'base' or 'camera' chooses the pose frame."""
+        out = {'instance': int(self.instance),
+               'pixel': [float(self.pixel[0]), float(self.pixel[1])],
+               'score': float(self.score) if np.isfinite(self.score) else None}
+        if self.reason is not None:
+            out['reason'] = self.reason.value
+            out['detail'] = self.detail
+            return out
+        pose = self.pose_base if target == 'base' else self.pose_camera
+        out['position'] = [float(v) for v in pose.translation]
+        out['orientation'] = [float(v) for v in pose.quaternion]
+        out['position_camera'] = [float(v) for v in self.position_camera]
+        out['normal_camera'] = [float(v) for v in self.normal_camera]
+        return out
+
+
+@dataclass
+class PipelineResult:
+    """Everything one frame produced.
+
+    ``accepted`` is ranked best first; ``rejected`` keeps each reason.
+    ``timing_ms`` maps stage name to milliseconds.
+    """
+
+    segmentation: Segmentation
+    accepted: list[GraspCandidate]
+    rejected: list[GraspCandidate]
+    timing_ms: dict[str, float]
+
+    @property
+    def best(self) -> GraspCandidate | None:
+        return self.accepted[0] if self.accepted else None
