@@ -1,0 +1,55 @@
+"""`grasp-perception` command line: one sub-command per module.
+
+Each module defines ``add_arguments(parser)`` and ``main(args) -> int``; modules
+are imported only when their sub-command runs, so `--help` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS = {
+    'demo': ('grasp_perception.demo', 'run the pipeline on a built-in synthetic bin and '
+             'write an annotated picture'),
+    'synth': ('grasp_perception.sim.synth', 'write synthetic bin scenes with ground truth '
+              'and a rosbag2'),
+    'eval': ('grasp_perception.evaluation.run', 'score the pipeline on synthetic scenes'),
+    'train': ('grasp_perception.training.train', 'train the class-agnostic Mask R-CNN'),
+    'replay': ('grasp_perception.ros.replay', 'publish a rosbag2 into the ROS graph'),
+    'process': ('grasp_perception.offline', 'run the pipeline over a rosbag2 offline'),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every sub-command's options."""
+    parser = argparse.ArgumentParser(
+        prog='grasp-perception', description='Suction grasps for bin picking from RGB-D.')
+    sub = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)
+    wanted = sys.argv[1] if len(sys.argv) > 1 else None
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        # Import a module's options only when it is the command asked for.
+        if name == wanted:
+            importlib.import_module(module).add_arguments(p)
+            p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `grasp-perception` console script."""
+    if argv is not None:
+        sys.argv = [sys.argv[0], *argv]
+    args = build_parser().parse_args()
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.main(args) or 0)
+    except ValueError as exc:
+        print(f'grasp-perception {args.command}: error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

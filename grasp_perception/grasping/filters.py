@@ -1,0 +1,109 @@
+"""Rejection filters: workspace, approach tilt, bin proximity and suction seal.
+
+Each check returns None when the grasp passes, or a short detail string naming
+the measured value when it fails; the pipeline attaches it to the candidate.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import CameraIntrinsics, RigidTransform
+from ..config import BinConfig, SuctionConfig, WorkspaceConfig
+from .surface_normal import PlaneFit
+
+
+def check_workspace(position_base: np.ndarray, config: WorkspaceConfig) -> str | None:
+    """Reject positions outside the workspace box (base frame, metres)."""
+    p = np.asarray(position_base, dtype=np.float64)
+    lo, hi = np.asarray(config.min_xyz), np.asarray(config.max_xyz)
+    if np.all(p >= lo) and np.all(p <= hi):
+        return None
+    return f'position {np.round(p, 3).tolist()} outside box {list(lo)}..{list(hi)}'
+
+
+def approach_tilt_deg(approach_base: np.ndarray) -> float:
+    """Angle between an approach direction (base frame) and straight down, degrees."""
+    a = np.asarray(approach_base, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    return float(np.degrees(np.arccos(np.clip(-a[2], -1.0, 1.0))))
+
+
+def check_tilt(approach_base: np.ndarray, *, max_tilt_deg: float) -> str | None:
+    """Reject approach directions tilted beyond ``max_tilt_deg`` from vertical."""
+    tilt = approach_tilt_deg(approach_base)
+    return None if tilt <= max_tilt_deg else f'tilt {tilt:.1f} deg > {max_tilt_deg:.1f}'
+
+
+def bin_frame(config: BinConfig) -> RigidTransform:
+    """Bin frame -> base: origin at the floor centre, +X along the bin's length."""
+    yaw = np.radians(config.yaw_deg)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return RigidTransform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
+                          np.asarray(config.center_xyz, dtype=np.float64))
+
+
+def check_bin(position_base: np.ndarray, config: BinConfig) -> str | None:
+    """Reject grasps on the bin: on or near a wall or the rim, outside it, or on the floor."""
+    if not config.enabled:
+        return None
+    p = bin_frame(config).inverse().apply(np.asarray(position_base, dtype=np.float64))
+    half = 0.5 * np.asarray(config.inner_size[:2])
+    margin = half - np.abs(p[:2])
+    if np.min(margin) < config.wall_margin_m:
+        return f'{np.min(margin) * 1000:.0f} mm from a bin wall (< {config.wall_margin_m * 1000:.0f})'
+    if p[2] < config.floor_margin_m:
+        return f'{p[2] * 1000:.1f} mm above the bin floor (< {config.floor_margin_m * 1000:.1f})'
+    return None
+
+
+def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
+               position: np.ndarray, config: SuctionConfig) -> str | None:
+    """Check that a suction cup on ``plane`` at ``position`` would seal.
+
+    All valid depth inside the cup's footprint (whatever object it belongs to)
+    must lie within ``seal_tolerance_m`` of the plane for at least
+    ``seal_min_fraction`` of the points, and nothing may stand above the plane
+    by more than twice the tolerance (a neighbour the cup would hit).
+
+    Parameters
+    ----------
+    depth : (H, W) float32, metres, NaN = invalid
+    intrinsics : CameraIntrinsics
+    plane : PlaneFit in the camera frame, normal towards the camera
+    position : (3,) grasp point, camera frame, metres
+    config : SuctionConfig
+    """
+    position = np.asarray(position, dtype=np.float64)
+    z = position[2]
+    if z <= 0:
+        return f'grasp depth {z:.3f} m is not in front of the camera'
+    r = config.cup_radius_m
+    u, v = intrinsics.project(position[None])[0]
+    # The footprint projects to at most r * f / z' pixels; widen for tilted planes.
+    half = int(np.ceil(1.5 * r * max(intrinsics.fx, intrinsics.fy) / z)) + 1
+    h, w = depth.shape
+    u0, u1 = max(int(u) - half, 0), min(int(u) + half + 1, w)
+    v0, v1 = max(int(v) - half, 0), min(int(v) + half + 1, h)
+    if u0 >= u1 or v0 >= v1:
+        return 'cup footprint outside the image'
+    patch = depth[v0:v1, u0:u1]
+    vv, uu = np.nonzero(np.isfinite(patch))
+    if len(uu) == 0:
+        return 'no valid depth under the cup'
+    pts = intrinsics.backproject(uu + u0, vv + v0, patch[vv, uu])
+    d = plane.signed_distance(pts)
+    tangential = (pts - position) - np.outer(d, plane.normal)
+    inside = np.einsum('ij,ij->i', tangential, tangential) <= r * r
+    n_inside = int(inside.sum())
+    expected = np.pi * (r * intrinsics.fx / z) * (r * intrinsics.fy / z) * abs(plane.normal[2])
+    if n_inside < max(5, 0.3 * expected):
+        return f'only {n_inside} valid depth points under the cup'
+    d = d[inside]
+    frac = float(np.mean(np.abs(d) <= config.seal_tolerance_m))
+    if frac < config.seal_min_fraction:
+        return f'{frac * 100:.0f}% of the cup footprint on the plane (< {config.seal_min_fraction * 100:.0f}%)'
+    # A robust maximum: single noisy pixels must not veto a grasp.
+    above = float(np.percentile(d, 98))
+    if above > 2 * config.seal_tolerance_m:
+        return f'something {above * 1000:.1f} mm above the cup plane'
+    return None

@@ -1,0 +1,66 @@
+"""6-DoF suction grasp pose from a surface point, its normal and the part's major axis.
+
+Convention (documented in the README): origin on the object surface; +Z is the
+approach direction, into the surface (minus the outward normal); +X is the
+object's major axis projected on the tangent plane; +Y = Z x X.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import CameraIntrinsics, RigidTransform
+from .surface_normal import PlaneFit
+
+
+def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> np.ndarray:
+    """Rotation whose columns are the grasp frame's X, Y, Z axes.
+
+    Parameters
+    ----------
+    normal : (3,) float
+        Outward surface normal (need not be unit length).
+    major_axis : (3,) float, optional
+        Preferred +X direction; it is projected on the tangent plane. When it is
+        missing or parallel to the normal, a fixed perpendicular is used.
+    """
+    normal = np.asarray(normal, dtype=np.float64)
+    n = np.linalg.norm(normal)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f'normal {normal.tolist()} has no direction')
+    z = -normal / n
+    candidates = [] if major_axis is None else [np.asarray(major_axis, dtype=np.float64)]
+    candidates += [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])]
+    for axis in candidates:
+        x = axis - z * (axis @ z)
+        if np.linalg.norm(x) > 1e-6 * max(np.linalg.norm(axis), 1e-12):
+            x /= np.linalg.norm(x)
+            break
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+def image_axis_on_plane(pixel: np.ndarray, axis_2d: np.ndarray, plane: PlaneFit,
+                        intrinsics: CameraIntrinsics, *, step_px: float = 10.0
+                        ) -> np.ndarray | None:
+    """Lift an image direction at ``pixel`` to a 3-D direction on ``plane``.
+
+    Both ``pixel`` and ``pixel + step_px * axis_2d`` are cast as rays onto the
+    plane; the difference of the hits is the 3-D direction (unit, camera frame),
+    or None when a ray misses the plane.
+    """
+    pixel = np.asarray(pixel, dtype=np.float64)
+    axis_2d = np.asarray(axis_2d, dtype=np.float64)
+    rays = intrinsics.backproject(np.array([pixel[0], pixel[0] + step_px * axis_2d[0]]),
+                                  np.array([pixel[1], pixel[1] + step_px * axis_2d[1]]),
+                                  np.ones(2))
+    a = plane.intersect_ray(rays[0])
+    b = plane.intersect_ray(rays[1])
+    if a is None or b is None or np.linalg.norm(b - a) < 1e-12:
+        return None
+    return (b - a) / np.linalg.norm(b - a)
+
+
+def grasp_pose(position: np.ndarray, normal: np.ndarray,
+               major_axis: np.ndarray | None = None) -> RigidTransform:
+    """Grasp frame -> camera transform at ``position`` (metres) with the convention above."""
+    return RigidTransform(grasp_rotation(normal, major_axis), np.asarray(position, float))

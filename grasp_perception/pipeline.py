@@ -1,0 +1,232 @@
+"""One RGB-D frame in, ranked suction grasps out, with per-stage timings.
+
+Per object (second paper, II-A): mask centroid projected onto the skeleton of
+(mask AND valid depth), or the point halfway between two holes (first paper);
+back-projection of the object's depth, voxel downsampling, the K nearest points
+to the grasp point, a Theil-Sen plane giving the approach normal; then the pose,
+the filters, and ranking by height in the base frame.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import CameraIntrinsics, RigidTransform, check_depth
+from .config import PipelineConfig
+from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace
+from .grasping.grasp_point import edge_clearance, mask_centroid, skeleton_grasp_point
+from .grasping.orientation import find_hole_pair, mask_major_axis
+from .grasping.pose import grasp_pose, image_axis_on_plane
+from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
+from .segmentation.base import Segmenter, build_segmenter
+from .types import GraspCandidate, PipelineResult, RejectReason, Segmentation
+
+
+def camera_to_base_from_config(config: PipelineConfig) -> RigidTransform:
+    """The static camera optical frame -> base transform of the config."""
+    return RigidTransform.from_xyz_quat(config.frames.camera_to_base_xyz,
+                                        config.frames.camera_to_base_quat)
+
+
+def check_rgb(rgb: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Validate an (H, W, 3) uint8 RGB image of the given (H, W)."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f'rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}')
+    if rgb.shape[:2] != tuple(shape):
+        raise ValueError(f'rgb has shape {rgb.shape[:2]}, depth {tuple(shape)}')
+    return rgb
+
+
+@dataclass
+class _Object:
+    """Working state of one object while its grasp is computed."""
+
+    index: int
+    mask: np.ndarray
+    candidate: GraspCandidate
+
+
+class GraspPipeline:
+    """Segment objects and compute one suction grasp per object.
+
+    Parameters
+    ----------
+    config : PipelineConfig
+    segmenter : Segmenter, optional
+        Overrides the segmenter the config names (built once, here).
+    """
+
+    def __init__(self, config: PipelineConfig | None = None, *,
+                 segmenter: Segmenter | None = None) -> None:
+        self.config = config or PipelineConfig()
+        self._segmenter = segmenter
+        self.camera_to_base = camera_to_base_from_config(self.config)
+
+    @property
+    def segmenter(self) -> Segmenter:
+        """The segmenter, built on first use so geometry-only callers need no weights."""
+        if self._segmenter is None:
+            self._segmenter = build_segmenter(self.config.segmentation)
+        return self._segmenter
+
+    def process(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
+                camera_to_base: RigidTransform | None = None,
+                segmentation: Segmentation | None = None) -> PipelineResult:
+        """Compute ranked grasps for one frame.
+
+        Parameters
+        ----------
+        rgb : (H, W, 3) uint8, RGB
+        depth : (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
+        intrinsics : CameraIntrinsics of both images
+        camera_to_base : RigidTransform, optional
+            Camera optical frame -> base; defaults to the config's static extrinsic.
+        segmentation : Segmentation, optional
+            Masks to use instead of running the segmenter (e.g. ground truth).
+
+        Returns
+        -------
+        PipelineResult with accepted candidates ranked best (highest) first.
+        """
+        timing: dict[str, float] = {}
+        t0 = time.perf_counter()
+        depth = check_depth(depth, intrinsics)
+        rgb = check_rgb(rgb, depth.shape)
+        cam_to_base = camera_to_base or self.camera_to_base
+        t = time.perf_counter()
+        if segmentation is None:
+            segmentation = self.segmenter.segment(rgb, depth, intrinsics)
+        elif segmentation.masks.shape[1:] != depth.shape:
+            raise ValueError(
+                f'segmentation masks have shape {segmentation.masks.shape[1:]}, '
+                f'depth {depth.shape}')
+        timing['segmentation'] = (time.perf_counter() - t) * 1e3
+        t = time.perf_counter()
+        rng = np.random.default_rng(self.config.grasp.seed)
+        candidates = [self._grasp_for(i, mask, depth, intrinsics, cam_to_base, rng)
+                      for i, mask in enumerate(segmentation.masks)]
+        timing['grasps'] = (time.perf_counter() - t) * 1e3
+        accepted = sorted((c for c in candidates if c.accepted), key=lambda c: -c.score)
+        rejected = [c for c in candidates if not c.accepted]
+        timing['total'] = (time.perf_counter() - t0) * 1e3
+        return PipelineResult(segmentation, accepted, rejected, timing)
+
+    # -- one object -----------------------------------------------------------------
+    def _grasp_for(self, index: int, mask: np.ndarray, depth: np.ndarray,
+                   intrinsics: CameraIntrinsics, cam_to_base: RigidTransform,
+                   rng: np.random.Generator) -> GraspCandidate:
+        cfg = self.config
+        g = cfg.grasp
+        area = int(mask.sum())
+        centroid = mask_centroid(mask)
+        cand = GraspCandidate(instance=index, pixel=centroid if centroid is not None
+                              else np.full(2, np.nan), mask_area_px=area)
+
+        def reject(reason: RejectReason, detail: str) -> GraspCandidate:
+            cand.reason, cand.detail = reason, detail
+            return cand
+
+        if area < g.min_mask_area_px:
+            return reject(RejectReason.SMALL_MASK, f'{area} px < {g.min_mask_area_px}')
+        valid = mask & np.isfinite(depth)
+        n_valid = int(valid.sum())
+        if n_valid < max(3, g.min_valid_depth_fraction * area):
+            return reject(RejectReason.LOW_VALID_DEPTH,
+                          f'{n_valid} of {area} mask pixels have depth')
+        z_med = float(np.median(depth[valid]))
+        cup_px = cfg.suction.cup_radius_m * intrinsics.fx / z_med
+        min_clear = g.min_edge_distance_px or cup_px
+
+        # Grasp pixel and 2-D orientation.
+        holes = find_hole_pair(mask) if g.use_holes else None
+        axis_2d = None
+        pixel = None
+        if holes is not None:
+            hp = holes.grasp_pixel
+            if valid[int(round(hp[1])), int(round(hp[0]))]:
+                pixel, axis_2d = hp, holes.axis
+        if pixel is None:
+            if g.grasp_point == 'centroid':
+                pixel = centroid
+            else:
+                pixel = skeleton_grasp_point(mask, valid=valid, min_clearance_px=min_clear,
+                                             centroid=centroid)
+        if pixel is None:
+            return reject(RejectReason.NO_GRASP_POINT, 'empty skeleton')
+        cand.pixel = np.asarray(pixel, dtype=np.float64)
+        if axis_2d is None:
+            major = mask_major_axis(mask)
+            axis_2d = major[0] if major is not None else None
+
+        # Only the object's points near the grasp pixel are back-projected: the
+        # window grows until it holds twice K voxels, which saves most of the work
+        # on large objects without changing which neighbours the fit sees.
+        points = self._object_points(valid, depth, intrinsics, cand.pixel, z_med)
+        if len(points) < 3:
+            return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
+        u, v = int(round(cand.pixel[0])), int(round(cand.pixel[1]))
+        query_z = depth[v, u] if valid[v, u] else z_med
+        query = intrinsics.backproject(cand.pixel[0], cand.pixel[1], query_z)
+        nearest = k_nearest(points, query, k=g.knn_k)
+        try:
+            plane = fit_plane(nearest, method=g.normal_method, n_subsets=g.theil_sen_subsets,
+                              rng=rng)
+        except ValueError as exc:
+            return reject(RejectReason.DEGENERATE_FIT, str(exc))
+        ray = intrinsics.backproject(cand.pixel[0], cand.pixel[1], 1.0)
+        position = plane.intersect_ray(ray)
+        if position is None or np.linalg.norm(position - query) > 0.05:
+            position = query
+        cand.position_camera = position
+        cand.normal_camera = plane.normal
+        axis_3d = None
+        if axis_2d is not None:
+            axis_3d = image_axis_on_plane(cand.pixel, axis_2d, plane, intrinsics)
+        cand.pose_camera = grasp_pose(position, plane.normal, axis_3d)
+        cand.pose_base = cam_to_base @ cand.pose_camera
+        p_base = cand.pose_base.translation
+        cand.score = float(p_base[2])
+
+        # Filters, cheapest first; each rejection says what it measured.
+        clearance = edge_clearance(mask, cand.pixel)
+        if clearance < min_clear:
+            return reject(RejectReason.NEAR_EDGE,
+                          f'{clearance:.1f} px from the mask edge (< {min_clear:.1f})')
+        detail = check_workspace(p_base, cfg.workspace)
+        if detail:
+            return reject(RejectReason.OUTSIDE_WORKSPACE, detail)
+        detail = check_tilt(cand.pose_base.rotation[:, 2], max_tilt_deg=cfg.suction.max_tilt_deg)
+        if detail:
+            return reject(RejectReason.TILT, detail)
+        detail = check_bin(p_base, cfg.bin)
+        if detail:
+            return reject(RejectReason.ON_BIN, detail)
+        detail = check_seal(depth, intrinsics, plane, position, cfg.suction)
+        if detail:
+            return reject(RejectReason.SEAL, detail)
+        return cand
+
+    def _object_points(self, valid: np.ndarray, depth: np.ndarray,
+                       intrinsics: CameraIntrinsics, pixel: np.ndarray,
+                       z: float) -> np.ndarray:
+        """Voxel-downsampled object points around ``pixel`` holding >= K voxels."""
+        g = self.config.grasp
+        voxel = g.voxel_size_m
+        # Radius (m) of a disc holding K voxels, doubled for margin.
+        radius = (2.0 * max(voxel, 0.001) * np.sqrt(g.knn_k / np.pi)
+                  + self.config.suction.cup_radius_m)
+        h, w = valid.shape
+        while True:
+            half = int(np.ceil(radius * intrinsics.fx / z)) + 1
+            u0, u1 = max(int(pixel[0]) - half, 0), min(int(pixel[0]) + half + 1, w)
+            v0, v1 = max(int(pixel[1]) - half, 0), min(int(pixel[1]) + half + 1, h)
+            vv, uu = np.nonzero(valid[v0:v1, u0:u1])
+            pts = intrinsics.backproject(uu + u0, vv + v0, depth[vv + v0, uu + u0])
+            pts = voxel_downsample(pts, voxel_size=voxel)
+            whole = u0 == 0 and v0 == 0 and u1 == w and v1 == h
+            if len(pts) >= 2 * g.knn_k or whole:
+                return pts
+            radius *= 2.0

@@ -1,0 +1,268 @@
+"""Known-answer tests of each geometric step of the grasp computation."""
+import cv2
+import numpy as np
+import pytest
+
+from grasp_perception.camera import CameraIntrinsics, RigidTransform
+from grasp_perception.config import BinConfig, SuctionConfig, WorkspaceConfig
+from grasp_perception.grasping.filters import (
+    approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace)
+from grasp_perception.grasping.grasp_point import (
+    edge_clearance, mask_centroid, skeleton_grasp_point)
+from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
+from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
+from grasp_perception.grasping.surface_normal import (
+    PlaneFit, fit_plane, k_nearest, lstsq_plane, theil_sen_plane, voxel_downsample)
+
+K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+
+
+def tilted_plane(tilt_deg, *, n=200, outliers=0.2, noise=0.0005, rng=0):
+    """Points of a 6 cm patch at 0.7 m tilted about camera Y, with gross outliers."""
+    rng = np.random.default_rng(rng)
+    t = np.radians(tilt_deg)
+    normal = np.array([np.sin(t), 0.0, -np.cos(t)])
+    u, v = np.array([np.cos(t), 0.0, np.sin(t)]), np.array([0.0, 1.0, 0.0])
+    uv = rng.uniform(-0.03, 0.03, (n, 2))
+    pts = np.array([0, 0, 0.7]) + uv[:, :1] * u + uv[:, 1:] * v
+    pts += rng.normal(0, noise, (n, 1)) * normal
+    k = int(outliers * n)
+    pts[:k] += normal * rng.uniform(0.005, 0.03, (k, 1)) + rng.normal(0, 0.01, (k, 3))
+    return pts, normal
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b),
+                                        -1, 1)))
+
+
+@pytest.mark.parametrize('tilt', [0, 30, 60, 85])
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_theil_sen_recovers_tilt_with_outliers(tilt, seed):
+    pts, normal = tilted_plane(tilt, rng=seed)
+    fit = theil_sen_plane(pts, rng=seed)
+    assert angle_deg(fit.normal, normal) < 1.0
+    # Oriented towards the camera at the origin.
+    assert fit.normal @ (-fit.point) > 0
+    assert abs(fit.signed_distance(pts[-50:])).max() < 0.003
+
+
+def test_theil_sen_beats_least_squares_on_outliers():
+    errs_ts, errs_ls = [], []
+    for seed in range(10):
+        pts, normal = tilted_plane(30, outliers=0.2, rng=seed)
+        errs_ts.append(angle_deg(theil_sen_plane(pts, rng=seed).normal, normal))
+        errs_ls.append(angle_deg(lstsq_plane(pts).normal, normal))
+    assert np.median(errs_ts) < 0.5
+    assert np.median(errs_ls) > 3 * np.median(errs_ts)
+
+
+def test_theil_sen_is_reproducible_and_matches_small_inputs():
+    pts, normal = tilted_plane(45, n=12, outliers=0.0)
+    a = theil_sen_plane(pts, rng=3)
+    b = theil_sen_plane(pts, rng=3)
+    np.testing.assert_array_equal(a.normal, b.normal)
+    assert angle_deg(a.normal, normal) < 2.0
+
+
+@pytest.mark.parametrize('bad', [np.zeros((2, 3)), np.zeros((10, 2)),
+                                 np.full((5, 3), np.nan)])
+def test_plane_fit_rejects_bad_points(bad):
+    with pytest.raises(ValueError):
+        fit_plane(bad)
+
+
+def test_plane_fit_rejects_collinear_points_and_unknown_method():
+    line = np.outer(np.linspace(0, 1, 10), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match='collinear'):
+        theil_sen_plane(line)
+    with pytest.raises(ValueError, match='method'):
+        fit_plane(np.eye(3), method='ransac')
+
+
+def test_voxel_downsample_averages_each_voxel():
+    pts = np.array([[0.0001, 0.0001, 0.5], [0.0009, 0.0009, 0.5009],
+                    [0.0051, 0.0, 0.5], [0.0059, 0.0, 0.5]])
+    out = voxel_downsample(pts, voxel_size=0.002)
+    assert len(out) == 2
+    expected = {tuple(np.round(pts[:2].mean(0), 6)), tuple(np.round(pts[2:].mean(0), 6))}
+    assert {tuple(np.round(p, 6)) for p in out} == expected
+    np.testing.assert_array_equal(voxel_downsample(pts, voxel_size=0), pts)
+    with pytest.raises(ValueError):
+        voxel_downsample(pts, voxel_size=-1)
+
+
+def test_k_nearest_matches_brute_force():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3))
+    q = rng.normal(size=3)
+    got = k_nearest(pts, q, k=20)
+    want = pts[np.argsort(np.linalg.norm(pts - q, axis=1))[:20]]
+    np.testing.assert_allclose(got, want)
+    assert len(k_nearest(pts[:5], q, k=20)) == 5
+
+
+def l_shape():
+    m = np.zeros((200, 200), bool)
+    m[20:180, 20:50] = True
+    m[150:180, 20:180] = True
+    return m
+
+
+def ring():
+    m = np.zeros((200, 200), np.uint8)
+    cv2.circle(m, (100, 100), 70, 1, -1)
+    cv2.circle(m, (100, 100), 45, 0, -1)
+    return m.astype(bool)
+
+
+@pytest.mark.parametrize('make', [l_shape, ring])
+def test_skeleton_point_lies_inside_when_centroid_does_not(make):
+    mask = make()
+    c = mask_centroid(mask)
+    assert not mask[int(round(c[1])), int(round(c[0]))]
+    p = skeleton_grasp_point(mask)
+    assert mask[int(p[1]), int(p[0])]
+    # On the medial axis: about half the part's width from either edge.
+    assert edge_clearance(mask, p) >= 10
+
+
+def test_skeleton_point_prefers_clearance_for_the_cup():
+    mask = l_shape()
+    p = skeleton_grasp_point(mask, min_clearance_px=14)
+    assert edge_clearance(mask, p) >= 14
+    # No pixel has 40 px clearance: the most central skeleton pixel is returned.
+    q = skeleton_grasp_point(mask, min_clearance_px=40)
+    assert edge_clearance(mask, q) >= 14
+
+
+def test_skeleton_uses_valid_depth_and_handles_empty():
+    mask = np.zeros((100, 100), bool)
+    mask[10:90, 10:90] = True
+    valid = np.zeros_like(mask)
+    valid[10:90, 10:40] = True  # depth only on the left third
+    p = skeleton_grasp_point(mask, valid=valid)
+    assert valid[int(p[1]), int(p[0])]
+    assert skeleton_grasp_point(np.zeros((10, 10), bool)) is None
+    assert mask_centroid(np.zeros((10, 10), bool)) is None
+    with pytest.raises(ValueError):
+        skeleton_grasp_point(np.zeros((10, 10, 3), bool))
+
+
+def crank(angle_deg, center=(150, 150)):
+    """A flat crank: a stadium with a big and a small hole along ``angle_deg``."""
+    m = np.zeros((300, 300), np.uint8)
+    a = np.radians(angle_deg)
+    d = np.array([np.cos(a), np.sin(a)])
+    c = np.array(center, float)
+    big, small = c - 45 * d, c + 45 * d
+    cv2.line(m, tuple(int(x) for x in big), tuple(int(x) for x in small), 1, 60)
+    cv2.circle(m, tuple(int(x) for x in big), 30, 1, -1)
+    cv2.circle(m, tuple(int(x) for x in small), 30, 1, -1)
+    cv2.circle(m, tuple(int(x) for x in big), 16, 0, -1)
+    cv2.circle(m, tuple(int(x) for x in small), 9, 0, -1)
+    return m.astype(bool), big, small
+
+
+@pytest.mark.parametrize('angle', [0, 37, 90, 200, -60])
+def test_hole_pair_gives_crank_angle_and_midpoint(angle):
+    mask, big, small = crank(angle)
+    pair = find_hole_pair(mask)
+    assert pair is not None
+    err = np.degrees(np.angle(np.exp(1j * (pair.angle_rad - np.radians(angle)))))
+    assert abs(err) < 2.0
+    np.testing.assert_allclose(pair.grasp_pixel, (big + small) / 2, atol=1.5)
+    assert mask[int(pair.grasp_pixel[1]), int(pair.grasp_pixel[0])]
+
+
+def test_hole_pair_needs_two_holes_of_different_size():
+    assert find_hole_pair(ring()) is None
+    mask, _, _ = crank(0)
+    equal = mask.copy().astype(np.uint8)
+    cv2.circle(equal, (105, 150), 16, 0, -1)
+    cv2.circle(equal, (195, 150), 16, 0, -1)
+    assert find_hole_pair(equal.astype(bool)) is None
+
+
+@pytest.mark.parametrize('angle', [0, 30, 75, 120])
+def test_major_axis_of_rotated_rectangle(angle):
+    m = np.zeros((300, 300), np.uint8)
+    box = cv2.boxPoints(((150, 150), (160, 40), angle)).astype(np.int32)
+    cv2.fillPoly(m, [box], 1)
+    axis, elongation = mask_major_axis(m.astype(bool))
+    got = np.degrees(np.arctan2(axis[1], axis[0])) % 180
+    assert abs((got - angle + 90) % 180 - 90) < 1.0
+    assert elongation > 3
+    assert axis[0] >= 0
+
+
+def test_grasp_rotation_convention():
+    n = np.array([0.2, -0.1, -1.0])
+    r = grasp_rotation(n, np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    np.testing.assert_allclose(r[:, 2], -n / np.linalg.norm(n))
+    assert r[0, 0] > 0.9  # +X stays close to the requested axis
+    # An axis parallel to the normal falls back to a perpendicular.
+    r2 = grasp_rotation(np.array([0, 0, -1.0]), np.array([0, 0, 1.0]))
+    assert abs(r2[:, 0] @ r2[:, 2]) < 1e-12
+    with pytest.raises(ValueError):
+        grasp_rotation(np.zeros(3))
+
+
+def test_image_axis_lifts_onto_a_tilted_plane():
+    t = np.radians(40)
+    plane = PlaneFit(np.array([np.sin(t), 0, -np.cos(t)]), np.array([0, 0, 0.7]), 0.0)
+    d = image_axis_on_plane(np.array([319.5, 239.5]), np.array([1.0, 0.0]), plane, K)
+    assert abs(d @ plane.normal) < 1e-9
+    assert d[0] > 0.7 and abs(d[1]) < 1e-9
+
+
+def test_workspace_and_tilt_filters():
+    ws = WorkspaceConfig()
+    assert check_workspace(np.array([0.0, 0.0, 0.1]), ws) is None
+    assert 'outside' in check_workspace(np.array([0.0, 0.0, 1.0]), ws)
+    assert approach_tilt_deg(np.array([0, 0, -1.0])) == pytest.approx(0)
+    assert approach_tilt_deg(np.array([1, 0, -1.0])) == pytest.approx(45)
+    assert check_tilt(np.array([1, 0, -1.0]), max_tilt_deg=50) is None
+    assert 'tilt' in check_tilt(np.array([1, 0, -0.5]), max_tilt_deg=50)
+
+
+def test_bin_filter_walls_floor_and_yaw():
+    cfg = BinConfig()
+    assert check_bin(np.array([0.0, 0.0, 0.05]), cfg) is None
+    assert 'wall' in check_bin(np.array([0.195, 0.0, 0.05]), cfg)
+    assert 'wall' in check_bin(np.array([0.0, 0.5, 0.05]), cfg)  # outside = rim side
+    assert 'floor' in check_bin(np.array([0.0, 0.0, 0.001]), cfg)
+    rotated = BinConfig(yaw_deg=90.0)
+    assert check_bin(np.array([0.0, 0.17, 0.05]), rotated) is None
+    assert 'wall' in check_bin(np.array([0.17, 0.0, 0.05]), rotated)
+    assert check_bin(np.array([0.0, 0.0, 0.0]), BinConfig(enabled=False)) is None
+
+
+def flat_depth(z=0.7):
+    return np.full((480, 640), z, np.float32)
+
+
+def test_seal_passes_on_a_flat_surface_and_fails_on_a_step():
+    cfg = SuctionConfig()
+    depth = flat_depth()
+    plane = PlaneFit(np.array([0, 0, -1.0]), np.array([0, 0, 0.7]), 0.0)
+    p = np.array([0.0, 0.0, 0.7])
+    assert check_seal(depth, K, plane, p, cfg) is None
+    stepped = depth.copy()
+    stepped[:, 322:] = 0.68  # a neighbour 2 cm higher under half the cup
+    assert check_seal(stepped, K, plane, p, cfg) is not None
+    edge = depth.copy()
+    edge[:, 322:] = 0.75  # the surface ends: half the cup over a 5 cm drop
+    assert 'footprint' in check_seal(edge, K, plane, p, cfg)
+    holes = np.full_like(depth, np.nan)
+    assert 'no valid depth' in check_seal(holes, K, plane, p, cfg)
+
+
+def test_rigid_transform_round_trip():
+    q = np.array([0.1, -0.3, 0.2, 0.9])
+    t = RigidTransform.from_xyz_quat([0.1, 0.2, 0.3], q)
+    np.testing.assert_allclose(t.quaternion, q / np.linalg.norm(q), atol=1e-12)
+    pts = np.random.default_rng(0).normal(size=(5, 3))
+    np.testing.assert_allclose(t.inverse().apply(t.apply(pts)), pts, atol=1e-12)
