@@ -117,7 +117,8 @@ def depth_from_millimetres(depth_mm: np.ndarray) -> np.ndarray:
     depth_mm = np.asarray(depth_mm)
     if depth_mm.ndim != 2 or not np.issubdtype(depth_mm.dtype, np.integer):
         raise ValueError(
-            f'millimetre depth must be an (H, W) integer array, got {depth_mm.dtype} {depth_mm.shape}')
+            'millimetre depth must be an (H, W) integer array, '
+            f'got {depth_mm.dtype} {depth_mm.shape}')
     out = depth_mm.astype(np.float32) * np.float32(1e-3)
     out[depth_mm == 0] = np.nan
     return out
@@ -260,7 +261,8 @@ class RigidTransform:
         return np.asarray(vectors, dtype=np.float64) @ self.rotation.T
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (1.0, 0.0, 0.0)) -> RigidTransform:
+def look_at(eye: np.ndarray, target: np.ndarray,
+            up: np.ndarray = (1.0, 0.0, 0.0)) -> RigidTransform:
     """``camera_to_base`` of an optical frame at ``eye`` whose +Z looks at ``target``.
 
     ``up`` is the base-frame direction that should appear towards the top of

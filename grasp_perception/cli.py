@@ -22,7 +22,7 @@ SUBCOMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every sub-command's options."""
+    """Build the argument parser with every sub-command's options."""
     parser = argparse.ArgumentParser(
         prog='grasp-perception', description='Suction grasps for bin picking from RGB-D.')
     sub = parser.add_subparsers(dest='command', metavar='COMMAND', required=True)

@@ -8,24 +8,24 @@ the filters, and ranking by height in the base frame.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
+import time
 
 import numpy as np
 
-from .camera import CameraIntrinsics, RigidTransform, check_depth
+from .camera import CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace
 from .grasping.grasp_point import edge_clearance, mask_centroid, skeleton_grasp_point
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
 from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
-from .segmentation.base import Segmenter, build_segmenter
+from .segmentation.base import build_segmenter, Segmenter
 from .types import GraspCandidate, PipelineResult, RejectReason, Segmentation
 
 
 def camera_to_base_from_config(config: PipelineConfig) -> RigidTransform:
-    """The static camera optical frame -> base transform of the config."""
+    """Return the config's static camera optical frame -> base transform."""
     return RigidTransform.from_xyz_quat(config.frames.camera_to_base_xyz,
                                         config.frames.camera_to_base_quat)
 

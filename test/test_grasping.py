@@ -1,8 +1,5 @@
 """Known-answer tests of each geometric step of the grasp computation."""
 import cv2
-import numpy as np
-import pytest
-
 from grasp_perception.camera import CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, SuctionConfig, WorkspaceConfig
 from grasp_perception.grasping.filters import (
@@ -12,7 +9,9 @@ from grasp_perception.grasping.grasp_point import (
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
-    PlaneFit, fit_plane, k_nearest, lstsq_plane, theil_sen_plane, voxel_downsample)
+    fit_plane, k_nearest, lstsq_plane, PlaneFit, theil_sen_plane, voxel_downsample)
+import numpy as np
+import pytest
 
 K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
 
@@ -150,7 +149,7 @@ def test_skeleton_uses_valid_depth_and_handles_empty():
 
 
 def crank(angle_deg, center=(150, 150)):
-    """A flat crank: a stadium with a big and a small hole along ``angle_deg``."""
+    """Draw a flat crank: a stadium with a big and a small hole along ``angle_deg``."""
     m = np.zeros((300, 300), np.uint8)
     a = np.radians(angle_deg)
     d = np.array([np.cos(a), np.sin(a)])

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .surface_normal import PlaneFit
 from ..camera import CameraIntrinsics, RigidTransform
 from ..config import BinConfig, SuctionConfig, WorkspaceConfig
-from .surface_normal import PlaneFit
 
 
 def check_workspace(position_base: np.ndarray, config: WorkspaceConfig) -> str | None:
@@ -50,7 +50,8 @@ def check_bin(position_base: np.ndarray, config: BinConfig) -> str | None:
     half = 0.5 * np.asarray(config.inner_size[:2])
     margin = half - np.abs(p[:2])
     if np.min(margin) < config.wall_margin_m:
-        return f'{np.min(margin) * 1000:.0f} mm from a bin wall (< {config.wall_margin_m * 1000:.0f})'
+        return (f'{np.min(margin) * 1000:.0f} mm from a bin wall '
+                f'(< {config.wall_margin_m * 1000:.0f})')
     if p[2] < config.floor_margin_m:
         return f'{p[2] * 1000:.1f} mm above the bin floor (< {config.floor_margin_m * 1000:.1f})'
     return None
@@ -101,7 +102,8 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     d = d[inside]
     frac = float(np.mean(np.abs(d) <= config.seal_tolerance_m))
     if frac < config.seal_min_fraction:
-        return f'{frac * 100:.0f}% of the cup footprint on the plane (< {config.seal_min_fraction * 100:.0f}%)'
+        return (f'{frac * 100:.0f}% of the cup footprint on the plane '
+                f'(< {config.seal_min_fraction * 100:.0f}%)')
     # A robust maximum: single noisy pixels must not veto a grasp.
     above = float(np.percentile(d, 98))
     if above > 2 * config.seal_tolerance_m:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import CameraIntrinsics, RigidTransform
 from .surface_normal import PlaneFit
+from ..camera import CameraIntrinsics, RigidTransform
 
 
 def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> np.ndarray:

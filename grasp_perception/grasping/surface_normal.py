@@ -52,7 +52,7 @@ def voxel_downsample(points: np.ndarray, *, voxel_size: float) -> np.ndarray:
 
 
 def k_nearest(points: np.ndarray, query: np.ndarray, *, k: int) -> np.ndarray:
-    """The ``k`` points nearest to ``query`` (all of them when fewer), nearest first.
+    """Return the ``k`` points nearest to ``query`` (all when fewer), nearest first.
 
     Parameters
     ----------

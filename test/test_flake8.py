@@ -1,0 +1,16 @@
+"""ament_flake8 over the package, the tests and the benchmarks (ROS 2's own lint rules)."""
+from pathlib import Path
+
+from ament_flake8.main import main_with_errors
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.flake8
+@pytest.mark.linter
+def test_flake8():
+    paths = [str(ROOT / p) for p in ('grasp_perception', 'test', 'bench', 'launch', 'setup.py')
+             if (ROOT / p).exists()]
+    rc, errors = main_with_errors(argv=paths)
+    assert rc == 0, f'Found {len(errors)} code style errors / warnings:\n' + '\n'.join(errors)
