@@ -1,0 +1,63 @@
+"""`grasp-perception demo`: the pipeline on a built-in synthetic bin, as a picture and a table."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import PipelineConfig
+from .pipeline import GraspPipeline
+from .sim.scene import generate_scene
+from .visualize import depth_colormap, draw_result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the demo's options."""
+    parser.add_argument('--out', default='demo_out', help='output folder (default demo_out/)')
+    parser.add_argument('--seed', type=int, default=7, help='scene seed')
+    parser.add_argument('--difficulty', choices=('easy', 'medium'), default='medium')
+    parser.add_argument('--params-file', help='ROS params file (default: built-in defaults)')
+
+
+def main(args: argparse.Namespace) -> int:
+    """Generate a scene, compute grasps, write demo.png and grasps.json, print a table."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = PipelineConfig.from_yaml(args.params_file) if args.params_file else PipelineConfig()
+    scene = generate_scene(rng=args.seed, difficulty=args.difficulty)
+    config = base.replace(scene.config_overrides())
+    result = GraspPipeline(config).process(scene.rgb, scene.depth, scene.intrinsics)
+
+    picture = draw_result(scene.rgb, result, scene.intrinsics)
+    panel = np.concatenate([picture, depth_colormap(scene.depth)], axis=1)
+    cv2.imwrite(str(out / 'demo.png'), cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
+    target = config.frames.target_frame or 'camera'
+    doc = {
+        'scene': {'seed': args.seed, 'difficulty': args.difficulty,
+                  'objects': len(scene.objects)},
+        'target_frame': target,
+        'grasps': [c.to_dict(target='base' if config.frames.target_frame else 'camera')
+                   for c in result.accepted],
+        'rejected': [c.to_dict() for c in result.rejected],
+        'timing_ms': result.timing_ms,
+    }
+    (out / 'grasps.json').write_text(json.dumps(doc, indent=2))
+
+    print(f'{len(scene.objects)} objects, {len(result.segmentation)} segmented, '
+          f'{len(result.accepted)} grasps accepted, {len(result.rejected)} rejected '
+          f'({result.timing_ms["total"]:.0f} ms)')
+    print(f'{"rank":>4} {"pixel (u, v)":>14} {"x":>7} {"y":>7} {"z":>7}  {"tilt":>5}  (m, deg,'
+          f' {target})')
+    for rank, c in enumerate(result.accepted, start=1):
+        p = c.pose_base.translation
+        approach = c.pose_base.rotation[:, 2]
+        tilt = np.degrees(np.arccos(np.clip(-approach[2], -1, 1)))
+        print(f'{rank:>4} {c.pixel[0]:>6.0f} {c.pixel[1]:>6.0f}  {p[0]:>7.3f} {p[1]:>7.3f} '
+              f'{p[2]:>7.3f}  {tilt:>5.1f}')
+    for c in result.rejected:
+        print(f'   - rejected {c.reason.value}: {c.detail}')
+    print(f'wrote {out / "demo.png"} and {out / "grasps.json"}')
+    return 0

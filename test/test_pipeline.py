@@ -1,0 +1,121 @@
+"""The pipeline end to end on analytic scenes with known answers, and its bad-input paths."""
+from grasp_perception.camera import CameraIntrinsics
+from grasp_perception.config import PipelineConfig
+from grasp_perception.pipeline import GraspPipeline
+from grasp_perception.types import RejectReason, Segmentation
+import numpy as np
+import pytest
+
+K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+CAMERA_HEIGHT = 0.8  # the default extrinsic: camera 0.8 m above the bin floor, looking down
+
+
+def box_scene(boxes, *, tilt_deg=0.0, noise=0.0, rng=0):
+    """Render boxes ``(x0, x1, y0, y1, height)`` (base frame, m) on the bin floor.
+
+    A box's top may be tilted about base +Y by ``tilt_deg`` (rising towards +X).
+    Returns rgb, depth and the label image (0 = floor).
+    """
+    rng = np.random.default_rng(rng)
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    rx, ry = (u - K.cx) / K.fx, (v - K.cy) / K.fy  # camera ray per unit depth
+    depth = np.full((K.height, K.width), CAMERA_HEIGHT)
+    labels = np.zeros((K.height, K.width), np.int32)
+    slope = np.tan(np.radians(tilt_deg))
+    for i, (x0, x1, y0, y1, h) in enumerate(boxes, start=1):
+        # Top plane in base: z = h + slope * (x - x0); camera z = 0.8 - z_base.
+        # Along a ray: x = rx * d, y = -ry * d, d = 0.8 - h - slope * (rx * d - x0).
+        d = (CAMERA_HEIGHT - h + slope * x0) / (1 + slope * rx)
+        x, y = rx * d, -ry * d
+        inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (d < depth)
+        depth[inside] = d[inside]
+        labels[inside] = i
+    depth += rng.normal(0, noise, depth.shape)
+    rgb = np.full((K.height, K.width, 3), 90, np.uint8)
+    rgb[labels > 0] = 200
+    return rgb, depth.astype(np.float32), labels
+
+
+def test_box_top_grasp_is_centred_vertical_and_ranked_by_height():
+    rgb, depth, labels = box_scene([(-0.12, -0.04, -0.05, 0.05, 0.08),
+                                    (0.02, 0.12, -0.04, 0.04, 0.12)])
+    result = GraspPipeline(PipelineConfig()).process(
+        rgb, depth, K, segmentation=Segmentation.from_label_image(labels))
+    assert [c.instance for c in result.accepted] == [1, 0]  # taller box first
+    best = result.best
+    np.testing.assert_allclose(best.pose_base.translation, [0.07, 0.0, 0.12], atol=0.004)
+    np.testing.assert_allclose(best.pose_base.rotation[:, 2], [0, 0, -1], atol=1e-3)
+    assert best.score == pytest.approx(0.12, abs=1e-3)
+    assert best.pose_base.rotation[:, 0] @ [1, 0, 0] > 0.99  # +X along the box's length
+    assert set(result.timing_ms) >= {'segmentation', 'grasps', 'total'}
+
+
+@pytest.mark.parametrize('tilt', [20.0, 40.0])
+def test_tilted_top_gives_tilted_approach(tilt):
+    rgb, depth, labels = box_scene([(-0.08, 0.08, -0.06, 0.06, 0.05)], tilt_deg=tilt,
+                                   noise=0.0008)
+    config = PipelineConfig().replace({'suction.max_tilt_deg': 60.0})
+    result = GraspPipeline(config).process(
+        rgb, depth, K, segmentation=Segmentation.from_label_image(labels))
+    assert len(result.accepted) == 1
+    approach = result.best.pose_base.rotation[:, 2]
+    expected = -np.array([-np.sin(np.radians(tilt)), 0, np.cos(np.radians(tilt))])
+    assert np.degrees(np.arccos(approach @ expected)) < 2.0
+
+
+def test_tilt_filter_rejects_with_reason():
+    rgb, depth, labels = box_scene([(-0.08, 0.08, -0.06, 0.06, 0.05)], tilt_deg=40)
+    config = PipelineConfig().replace({'suction.max_tilt_deg': 30.0})
+    result = GraspPipeline(config).process(
+        rgb, depth, K, segmentation=Segmentation.from_label_image(labels))
+    assert not result.accepted
+    assert result.rejected[0].reason is RejectReason.TILT
+    assert 'tilt' in result.rejected[0].detail
+
+
+def test_floor_and_wall_segments_are_rejected_as_bin():
+    rgb, depth, _ = box_scene([])
+    floor = np.zeros(depth.shape, bool)
+    floor[200:280, 280:360] = True
+    wall = np.zeros(depth.shape, bool)
+    u_wall = int(K.cx + K.fx * 0.195 / CAMERA_HEIGHT)
+    wall[200:280, u_wall - 20:u_wall + 20] = True
+    result = GraspPipeline(PipelineConfig()).process(
+        rgb, depth, K, segmentation=Segmentation.from_masks(np.stack([floor, wall])))
+    assert not result.accepted
+    assert [c.reason for c in result.rejected] == [RejectReason.ON_BIN, RejectReason.ON_BIN]
+
+
+def test_bad_masks_and_depth_give_reasons_not_crashes():
+    rgb, depth, labels = box_scene([(-0.05, 0.05, -0.05, 0.05, 0.1)])
+    empty = np.zeros((1, *depth.shape), bool)
+    tiny = np.zeros((1, *depth.shape), bool)
+    tiny[0, 240, 320] = True
+    pipe = GraspPipeline(PipelineConfig())
+    for masks, reason in [(empty, RejectReason.SMALL_MASK), (tiny, RejectReason.SMALL_MASK)]:
+        result = pipe.process(rgb, depth, K, segmentation=Segmentation.from_masks(masks))
+        assert result.rejected[0].reason is reason
+    nan_depth = np.full_like(depth, np.nan)
+    result = pipe.process(rgb, nan_depth, K,
+                          segmentation=Segmentation.from_label_image(labels))
+    assert result.rejected[0].reason is RejectReason.LOW_VALID_DEPTH
+    for c in result.rejected:
+        assert c.pose_base is None
+    assert not result.accepted
+
+
+def test_invalid_inputs_raise_value_errors_naming_them():
+    rgb, depth, labels = box_scene([])
+    pipe = GraspPipeline(PipelineConfig())
+    seg = Segmentation.from_label_image(labels)
+    with pytest.raises(ValueError, match='focal'):
+        CameraIntrinsics(fx=0, fy=0, cx=0, cy=0, width=640, height=480)
+    with pytest.raises(ValueError, match='shape'):
+        pipe.process(rgb, depth[:-1], K, segmentation=seg)
+    with pytest.raises(ValueError, match='rgb'):
+        pipe.process(rgb[:-1], depth, K, segmentation=seg)
+    with pytest.raises(ValueError, match='float'):
+        pipe.process(rgb, (depth * 1000).astype(np.uint16), K, segmentation=seg)
+    with pytest.raises(ValueError, match='masks'):
+        pipe.process(rgb, depth, K, segmentation=Segmentation.from_masks(
+            np.zeros((1, 10, 10), bool)))
