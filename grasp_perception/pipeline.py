@@ -21,7 +21,7 @@ from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
 from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
 from .segmentation.base import build_segmenter, Segmenter
-from .types import GraspCandidate, PipelineResult, RejectReason, Segmentation
+from .types import CellGeometry, GraspCandidate, PipelineResult, RejectReason, Segmentation
 
 
 def camera_to_base_from_config(config: PipelineConfig) -> RigidTransform:
@@ -98,7 +98,8 @@ class GraspPipeline:
         cam_to_base = camera_to_base or self.camera_to_base
         t = time.perf_counter()
         if segmentation is None:
-            segmentation = self.segmenter.segment(rgb, depth, intrinsics)
+            cell = CellGeometry(cam_to_base, self.config.bin)
+            segmentation = self.segmenter.segment(rgb, depth, intrinsics, cell=cell)
         elif segmentation.masks.shape[1:] != depth.shape:
             raise ValueError(
                 f'segmentation masks have shape {segmentation.masks.shape[1:]}, '

@@ -7,6 +7,7 @@ from enum import Enum
 import numpy as np
 
 from .camera import RigidTransform
+from .config import BinConfig
 
 
 @dataclass
@@ -61,6 +62,18 @@ class Segmentation:
         ids = [i for i in np.unique(labels) if i > 0]
         masks = np.stack([labels == i for i in ids]) if ids else np.zeros((0, *labels.shape), bool)
         return cls.from_masks(masks)
+
+
+@dataclass(frozen=True)
+class CellGeometry:
+    """What is known of the work cell: the calibrated camera pose and the bin.
+
+    Segmenters may use it as a prior (e.g. the bin floor plane); it is built
+    from the config's ``frames`` and ``bin`` sections for every frame.
+    """
+
+    camera_to_base: RigidTransform
+    bin: BinConfig  # noqa: A003
 
 
 class RejectReason(str, Enum):

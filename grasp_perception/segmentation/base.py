@@ -7,7 +7,7 @@ import numpy as np
 
 from ..camera import CameraIntrinsics
 from ..config import SegmentationConfig
-from ..types import Segmentation
+from ..types import CellGeometry, Segmentation
 
 
 class Segmenter(Protocol):
@@ -15,8 +15,8 @@ class Segmenter(Protocol):
 
     name: str
 
-    def segment(self, rgb: np.ndarray, depth: np.ndarray,
-                intrinsics: CameraIntrinsics) -> Segmentation:
+    def segment(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
+                cell: CellGeometry | None = None) -> Segmentation:
         """Segment the objects.
 
         Parameters
@@ -24,6 +24,8 @@ class Segmenter(Protocol):
         rgb : (H, W, 3) uint8, RGB order
         depth : (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
         intrinsics : CameraIntrinsics of both images
+        cell : CellGeometry, optional
+            The calibrated camera pose and bin, a prior a segmenter may use.
         """
         ...
 

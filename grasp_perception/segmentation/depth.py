@@ -1,0 +1,269 @@
+"""Weight-free instance segmentation of bin scenes from depth (and colour).
+
+The segmenter needs no learned weights, so it is the pipeline's default on a fresh
+machine. The geometry runs on every ``downsample``-th pixel (320x240 for a 640x480 frame
+by default), all vectorised (OpenCV / numpy, no per-pixel Python):
+
+1. Depth clean-up: invalid pixels filled by normalised convolution (small holes count as
+   measured, larger ones never seed a region), then a 5x5 median filter.
+2. Per-pixel 3-D points (camera optical frame) and normals from the box-filtered points.
+3. Support plane: RANSAC over the central part of the image, planes within 12 deg of the
+   optical axis, scored by inliers minus points below the plane, and refused when they hold
+   the image border (the table around the bin). Its inliers are background, and so is
+   everything outside the bin's footprint (the minimum-area rectangle of the inner floor
+   and the foot of the walls): walls, rim and table.
+4. Edges: depth steps measured off the local surface on both sides (so steep faces are not
+   cut), sharp normal creases (a smooth cylinder or sphere is not cut), colour edges.
+5. Regions: connected components of the eroded edge-free foreground, grown back over the
+   edges and invalid pixels to the nearest region.
+6. Merging of neighbouring regions whose shared boundary has no depth step, no concave
+   crease, and either no crease or a sharp convex one (the faces of one object), with
+   similar chromaticity unless the boundary is most of one region's outline (a label).
+7. Full-resolution masks (the floor test repeated per pixel); the score is the share of a
+   mask's outline that stands clear above its surroundings, damped for small masks.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from ._depth_geometry import (bin_footprint, dot, fill_invalid, fit_support_plane,
+                              plane_height, Planes, point_planes, rays, smoothed_normals)
+from ._depth_regions import boundary_scores, grow_labels, merge_regions, pair_statistics
+from ..camera import CameraIntrinsics, check_depth
+from ..config import DepthSegmenterConfig
+from ..types import CellGeometry, Segmentation
+
+
+class DepthSegmenter:
+    """Class-agnostic instance segmenter from depth (and colour), no weights.
+
+    Parameters
+    ----------
+    config : DepthSegmenterConfig
+        Thresholds (see the dataclass for units and ranges).
+    """
+
+    name = 'depth'
+
+    def __init__(self, config: DepthSegmenterConfig | None = None) -> None:
+        """Keep the config (defaults when None); nothing to load."""
+        self.config = config if config is not None else DepthSegmenterConfig()
+        #: Debug images of the last frame (support mask, edges, labels), for inspection.
+        self.debug: dict[str, np.ndarray] = {}
+
+    def segment(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
+                cell: CellGeometry | None = None) -> Segmentation:
+        """Segment the objects of one RGB-D frame.
+
+        Parameters
+        ----------
+        rgb : (H, W, 3) uint8, RGB order
+        depth : (H, W) float32, metres, NaN (or <= 0) = invalid, aligned to ``rgb``
+        intrinsics : CameraIntrinsics of both images
+        cell : CellGeometry, optional
+            Calibrated camera pose and bin (not used yet).
+
+        Returns
+        -------
+        Segmentation
+            One mask per object, none on the bin; scores in [0, 1].
+        """
+        rgb = np.asarray(rgb)
+        depth = np.asarray(depth)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f'rgb must be (H, W, 3), got shape {rgb.shape}')
+        if depth.ndim != 2:
+            raise ValueError(f'depth must be (H, W), got shape {depth.shape}')
+        if rgb.shape[:2] != depth.shape:
+            raise ValueError(f'rgb has shape {rgb.shape}, depth {depth.shape}: sizes differ')
+        if depth.shape != intrinsics.shape:
+            raise ValueError(
+                f'depth has shape {depth.shape}, intrinsics expect {intrinsics.shape}')
+        depth = check_depth(depth)
+        if rgb.dtype != np.uint8:
+            rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+        cfg = self.config
+        shape = depth.shape
+        valid_full = np.isfinite(depth)
+        if valid_full.sum() < max(cfg.min_area_px, 50):
+            return Segmentation.empty(shape)
+        f = cfg.downsample
+        # Processing runs on every f-th pixel; the masks are refined at full resolution.
+        depth_s = depth[::f, ::f]
+        rgb_s = rgb[::f, ::f]
+        valid = valid_full[::f, ::f]
+        ray_x, ray_y = rays(depth_s.shape, intrinsics.fx / f, intrinsics.fy / f,
+                            intrinsics.cx / f, intrinsics.cy / f)
+        r = max(1, int(round(cfg.normal_radius_px / f)))
+        area_px = 1.0 / (f * f)
+
+        z, valid = fill_invalid(depth_s, valid)
+        if cfg.smoothing_px > 0:
+            z = cv2.medianBlur(z, 5 if cfg.smoothing_px >= 2 else 3)
+        points = point_planes(z, ray_x, ray_y)
+        normals = smoothed_normals(points, radius=r)
+
+        # The bin is under the camera: its floor is the large plane of the central part of
+        # the image with nothing below it that does not reach the image border (the table
+        # outside the bin does). RANSAC keeps a wide inlier band against far-range noise.
+        step = max(1, 4 // f)
+        h, w = z.shape
+        win = (slice(int(0.2 * h), int(0.8 * h), step), slice(int(0.2 * w), int(0.8 * w), step))
+        band = np.zeros((h, w), bool)
+        bh, bw = max(1, h // 25), max(1, w // 25)
+        band[:bh] = band[-bh:] = True
+        band[:, :bw] = band[:, -bw:] = True
+        band &= valid
+        cloud = np.stack([p[win][valid[win]] for p in points], axis=1)
+        border = np.stack([p[band][::7] for p in points], axis=1)
+        plane = fit_support_plane(cloud, threshold=max(cfg.support_distance_m, 0.008),
+                                  border=border)
+        if plane is None:
+            return Segmentation.empty(shape)
+        height = plane_height(plane, z, ray_x, ray_y)
+        floor = valid & (height < cfg.support_distance_m)
+        inside = None
+        if cfg.wall_margin_m > 0:
+            # The footprint is spanned by the floor and the foot of the walls (steep surfaces
+            # next to the floor), so that a floor hidden by objects along a wall still
+            # reaches that wall.
+            base = _inner_floor(floor & (height > -0.5 * cfg.support_distance_m))
+            up = sum(np.float32(c) * nc for c, nc in zip(plane[:3], normals))
+            walls = valid & (np.abs(up) < 0.3) & (height > 0.01) & (height < 0.12)
+            inside = bin_footprint(points, base | (walls & _near(base, 3 * r)), plane,
+                                   margin=cfg.wall_margin_m)
+        background = floor | ~valid
+        if inside is not None:
+            background |= ~inside
+        foreground = ~background
+
+        steps, edges = self._edges(z, points, normals, rgb_s, foreground, r)
+        # Eroded so that slivers between parallel edges do not seed regions.
+        seeds = cv2.erode((foreground & ~edges).astype(np.uint8), np.ones((3, 3), np.uint8))
+        n_seed, seed_labels = cv2.connectedComponents(seeds, connectivity=4)
+        counts = np.bincount(seed_labels.ravel(), minlength=n_seed)
+        # Fragments smaller than this are edge noise: they are grown over, not kept.
+        keep = counts >= cfg.min_seed_px * area_px
+        keep[0] = False
+        remap = np.zeros(n_seed, np.int32)
+        remap[keep] = np.arange(1, keep.sum() + 1, dtype=np.int32)
+        seed_labels = remap[seed_labels]
+        domain = ~floor if inside is None else ~floor & inside
+        labels = grow_labels(seed_labels, domain, max_distance=cfg.grow_px / f)
+
+        stats = pair_statistics(labels, steps, points, normals, rgb_s, offset=2 * r + 2)
+        labels = merge_regions(labels, stats, cfg)
+        clear = boundary_scores(labels, z, cfg.depth_edge_m)
+        self.debug = {'background': background, 'edges': edges, 'labels': labels,
+                      'height': height}
+
+        # Back to full resolution: nearest label, then the full-resolution floor removed.
+        full = np.repeat(np.repeat(labels, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
+        rx, ry = rays(shape, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+        with np.errstate(invalid='ignore'):
+            full[plane_height(plane, depth, rx, ry) < cfg.support_distance_m] = 0
+        return self._to_segmentation(full, clear, cfg)
+
+    # -- steps ------------------------------------------------------------------------
+    def _edges(self, z: np.ndarray, points: Planes, normals: Planes, rgb: np.ndarray,
+               foreground: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) bool depth steps (along the normal), and all edges (steps, creases, colour)."""
+        cfg = self.config
+        tol = cfg.depth_edge_m * z
+        steps = np.zeros(z.shape, bool)
+        # The normals next to a step are smeared by the box filter, so each side's plane
+        # is taken from r + 1 px away; a step is off both planes, a steep face on neither.
+        far = r + 1
+        for axis in (0, 1):
+            d = [_shift(p, 1, axis) - p for p in points]
+            na = [_shift(n, -far, axis) for n in normals]
+            nb = [_shift(n, far + 1, axis) for n in normals]
+            step = np.minimum(np.abs(dot(d, na)), np.abs(dot(d, nb))) > tol
+            steps |= step | _shift(step, -1, axis)
+        steps &= foreground
+        edges = steps.copy()
+        # A crease is a normal change that does not grow with the spacing of the test:
+        # sharp (faces meeting), unlike the smooth turn of a cylinder or sphere.
+        thr = np.float32(np.deg2rad(cfg.normal_edge_deg))
+        # Normals within the filter's reach of a step are meaningless.
+        smeared = _near(steps, 3 * r + 1)
+        for axis in (0, 1):
+            near = _angle_across(normals, axis, r)
+            wide = _angle_across(normals, axis, 2 * r)
+            crease = (near > thr) & ((wide < 1.5 * near) | (near > 2.5 * thr))
+            edges |= crease & ~smeared
+        if cfg.color_edge > 0:
+            lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
+            gx = cv2.Sobel(lab, cv2.CV_16S, 1, 0, ksize=3).astype(np.float32)
+            gy = cv2.Sobel(lab, cv2.CV_16S, 0, 1, ksize=3).astype(np.float32)
+            grad2 = (gx * gx + gy * gy).sum(axis=2)
+            edges |= grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2
+        return steps, edges & foreground
+
+    def _to_segmentation(self, labels: np.ndarray, clear: np.ndarray,
+                         cfg: DepthSegmenterConfig) -> Segmentation:
+        """Masks of the labels large enough, scored and sorted best first."""
+        n = int(labels.max())
+        if n == 0:
+            return Segmentation.empty(labels.shape)
+        area = np.bincount(labels.ravel(), minlength=n + 1)
+        slices = ndimage.find_objects(labels)
+        ids = [i for i in range(1, n + 1)
+               if area[i] >= cfg.min_area_px and slices[i - 1] is not None]
+        if not ids:
+            return Segmentation.empty(labels.shape)
+        ids = np.asarray(ids)
+        size = 1.0 - np.exp(-area[ids] / (4.0 * cfg.min_area_px))
+        scores = np.clip((0.2 + 0.8 * clear[ids]) * size, 0.0, 1.0)
+        order = np.argsort(-scores, kind='stable')
+        masks = np.zeros((len(ids), *labels.shape), bool)
+        boxes = np.zeros((len(ids), 4), np.float32)
+        for k, j in enumerate(order):
+            i = int(ids[j])
+            sy, sx = slices[i - 1]
+            masks[k, sy, sx] = labels[sy, sx] == i
+            boxes[k] = (sx.start, sy.start, sx.stop, sy.stop)
+        return Segmentation(masks, scores[order].astype(np.float32), boxes)
+
+
+def _angle_across(normals: Planes, axis: int, s: int) -> np.ndarray:
+    """(H, W) angle (rad) between the normals ``s`` px before and after each pixel."""
+    c = dot([_shift(n, -s, axis) for n in normals], [_shift(n, s, axis) for n in normals])
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def _inner_floor(mask: np.ndarray) -> np.ndarray:
+    """Keep the large parts of ``mask`` that do not touch the image border.
+
+    The bin floor stays, the table outside the walls (and its speckles) goes.
+    """
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return mask
+    touch = np.zeros(n, bool)
+    for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        touch[edge] = True
+    touch[0] = True
+    if touch[1:].all():
+        return mask
+    # Speckles of the table that pass the height test do not touch the border either.
+    size = np.bincount(lab.ravel(), minlength=n)
+    keep = ~touch & (size >= 0.1 * size[~touch].max())
+    return keep[lab]
+
+
+def _shift(a: np.ndarray, k: int, axis: int) -> np.ndarray:
+    """``out[p] = a[p + k]`` along ``axis`` (0 rows, 1 columns), edge values replicated."""
+    n = a.shape[axis]
+    idx = np.clip(np.arange(n) + k, 0, n - 1)
+    return np.take(a, idx, axis=axis)
+
+
+def _near(mask: np.ndarray, distance: int) -> np.ndarray:
+    """Pixels within ``distance`` (chessboard) of ``mask``."""
+    if distance <= 0:
+        return mask
+    k = np.ones((2 * distance + 1, 2 * distance + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
