@@ -1,4 +1,5 @@
-"""Pinhole intrinsics, back-projection and rigid transforms (REP-103 frames).
+"""
+Pinhole intrinsics, back-projection and rigid transforms (REP-103 frames).
 
 The camera frame is the optical frame: +X right, +Y down, +Z forward.
 Robot frames (``base_link``) are +X forward, +Y left, +Z up.
@@ -12,7 +13,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics of a distortion-free (rectified) image.
+    """
+    Pinhole intrinsics of a distortion-free (rectified) image.
 
     Parameters
     ----------
@@ -22,6 +24,7 @@ class CameraIntrinsics:
         Principal point in pixels.
     width, height : int
         Image size in pixels, both > 0.
+
     """
 
     fx: float
@@ -87,7 +90,8 @@ class CameraIntrinsics:
 
 
 def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
-    """Validate a depth image and return it as float32 metres with NaN for invalid.
+    """
+    Validate a depth image and return it as float32 metres with NaN for invalid.
 
     Parameters
     ----------
@@ -96,6 +100,7 @@ def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics | None = None) -
         (convert 16UC1 millimetres with :func:`depth_from_millimetres`).
     intrinsics : CameraIntrinsics, optional
         When given, the depth shape must match the intrinsics' image size.
+
     """
     depth = np.asarray(depth)
     if depth.ndim != 2:
@@ -134,12 +139,15 @@ def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
 
 def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
                       mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project the valid pixels of a depth image.
+    """
+    Back-project the valid pixels of a depth image.
 
     Parameters
     ----------
-    depth : (H, W) float32, metres, NaN = invalid
-    intrinsics : CameraIntrinsics
+    depth
+        (H, W) float32, metres, NaN = invalid
+    intrinsics
+        CameraIntrinsics
     mask : (H, W) bool, optional
         Only pixels inside the mask are returned.
 
@@ -147,6 +155,7 @@ def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
     -------
     points : (N, 3) float64, metres, camera optical frame
     pixels : (N, 2) int64, ``(u, v)`` of each point
+
     """
     if depth.shape != intrinsics.shape:
         raise ValueError(f'depth has shape {depth.shape}, intrinsics expect {intrinsics.shape}')
@@ -199,7 +208,8 @@ def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RigidTransform:
-    """A rigid transform ``p_parent = R @ p_child + t``.
+    """
+    A rigid transform ``p_parent = R @ p_child + t``.
 
     ``camera_to_base`` maps camera-frame points into the base frame.
     """
@@ -263,7 +273,8 @@ class RigidTransform:
 
 def look_at(eye: np.ndarray, target: np.ndarray,
             up: np.ndarray = (1.0, 0.0, 0.0)) -> RigidTransform:
-    """``camera_to_base`` of an optical frame at ``eye`` whose +Z looks at ``target``.
+    """
+    ``camera_to_base`` of an optical frame at ``eye`` whose +Z looks at ``target``.
 
     ``up`` is the base-frame direction that should appear towards the top of
     the image (camera -Y).

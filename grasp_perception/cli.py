@@ -1,4 +1,5 @@
-"""`grasp-perception` command line: one sub-command per module.
+"""
+`grasp-perception` command line: one sub-command per module.
 
 Each module defines ``add_arguments(parser)`` and ``main(args) -> int``; modules
 are imported only when their sub-command runs, so `--help` stays fast.

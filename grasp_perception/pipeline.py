@@ -1,4 +1,5 @@
-"""One RGB-D frame in, ranked suction grasps out, with per-stage timings.
+"""
+One RGB-D frame in, ranked suction grasps out, with per-stage timings.
 
 Per object (second paper, II-A): mask centroid projected onto the skeleton of
 (mask AND valid depth), or the point halfway between two holes (first paper);
@@ -50,13 +51,16 @@ class _Object:
 
 
 class GraspPipeline:
-    """Segment objects and compute one suction grasp per object.
+    """
+    Segment objects and compute one suction grasp per object.
 
     Parameters
     ----------
-    config : PipelineConfig
+    config
+        PipelineConfig
     segmenter : Segmenter, optional
         Overrides the segmenter the config names (built once, here).
+
     """
 
     def __init__(self, config: PipelineConfig | None = None, *,
@@ -67,7 +71,7 @@ class GraspPipeline:
 
     @property
     def segmenter(self) -> Segmenter:
-        """The segmenter, built on first use so geometry-only callers need no weights."""
+        """Return the segmenter, built on first use so geometry-only callers need no weights."""
         if self._segmenter is None:
             self._segmenter = build_segmenter(self.config.segmentation)
         return self._segmenter
@@ -75,13 +79,17 @@ class GraspPipeline:
     def process(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
                 camera_to_base: RigidTransform | None = None,
                 segmentation: Segmentation | None = None) -> PipelineResult:
-        """Compute ranked grasps for one frame.
+        """
+        Compute ranked grasps for one frame.
 
         Parameters
         ----------
-        rgb : (H, W, 3) uint8, RGB
-        depth : (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
-        intrinsics : CameraIntrinsics of both images
+        rgb
+            (H, W, 3) uint8, RGB
+        depth
+            (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
+        intrinsics
+            CameraIntrinsics of both images
         camera_to_base : RigidTransform, optional
             Camera optical frame -> base; defaults to the config's static extrinsic.
         segmentation : Segmentation, optional
@@ -90,6 +98,7 @@ class GraspPipeline:
         Returns
         -------
         PipelineResult with accepted candidates ranked best (highest) first.
+
         """
         timing: dict[str, float] = {}
         t0 = time.perf_counter()

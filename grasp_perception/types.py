@@ -12,13 +12,15 @@ from .config import BinConfig
 
 @dataclass
 class Segmentation:
-    """Instance masks of one image.
+    """
+    Instance masks of one image.
 
     Attributes
     ----------
     masks : (N, H, W) bool
     scores : (N,) float32, confidence in [0, 1]
     boxes : (N, 4) float32, ``[x0, y0, x1, y1]`` pixels, inclusive-exclusive
+
     """
 
     masks: np.ndarray
@@ -66,7 +68,8 @@ class Segmentation:
 
 @dataclass(frozen=True)
 class CellGeometry:
-    """What is known of the work cell: the calibrated camera pose and the bin.
+    """
+    What is known of the work cell: the calibrated camera pose and the bin.
 
     Segmenters may use it as a prior (e.g. the bin floor plane); it is built
     from the config's ``frames`` and ``bin`` sections for every frame.
@@ -92,7 +95,8 @@ class RejectReason(str, Enum):
 
 @dataclass
 class GraspCandidate:
-    """One suction grasp on one segmented object.
+    """
+    One suction grasp on one segmented object.
 
     Attributes
     ----------
@@ -114,6 +118,7 @@ class GraspCandidate:
         None for an accepted candidate.
     detail : str
         Human-readable detail of the rejection (the measured value).
+
     """
 
     instance: int
@@ -150,7 +155,8 @@ class GraspCandidate:
 
 @dataclass
 class PipelineResult:
-    """Everything one frame produced.
+    """
+    Everything one frame produced.
 
     ``accepted`` is ranked best first; ``rejected`` keeps each reason.
     ``timing_ms`` maps stage name to milliseconds.

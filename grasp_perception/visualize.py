@@ -17,7 +17,8 @@ def _palette(n: int) -> np.ndarray:
 
 def draw_result(rgb: np.ndarray, result: PipelineResult, intrinsics: CameraIntrinsics, *,
                 arrow_length_m: float = 0.04, show_rejected: bool = True) -> np.ndarray:
-    """Draw the segmentation and the grasps over the colour image.
+    """
+    Draw the segmentation and the grasps over the colour image.
 
     Accepted grasps get a filled dot, their approach normal projected as an
     arrow (the outward normal: where the cup comes from) and their rank (1 =
@@ -25,15 +26,21 @@ def draw_result(rgb: np.ndarray, result: PipelineResult, intrinsics: CameraIntri
 
     Parameters
     ----------
-    rgb : (H, W, 3) uint8, RGB
-    result : PipelineResult of the same frame
-    intrinsics : CameraIntrinsics
+    rgb
+        (H, W, 3) uint8, RGB
+    result
+        PipelineResult of the same frame
+    intrinsics
+        CameraIntrinsics
     arrow_length_m : float
         Length of the drawn normal in metres.
+    show_rejected : bool
+        Also mark the rejected candidates.
 
     Returns
     -------
     (H, W, 3) uint8 RGB picture.
+
     """
     out = rgb.astype(np.float32).copy()
     masks = result.segmentation.masks

@@ -11,7 +11,8 @@ CAMERA_HEIGHT = 0.8  # the default extrinsic: camera 0.8 m above the bin floor, 
 
 
 def box_scene(boxes, *, tilt_deg=0.0, noise=0.0, rng=0):
-    """Render boxes ``(x0, x1, y0, y1, height)`` (base frame, m) on the bin floor.
+    """
+    Render boxes ``(x0, x1, y0, y1, height)`` (base frame, m) on the bin floor.
 
     A box's top may be tilted about base +Y by ``tilt_deg`` (rising towards +X).
     Returns rgb, depth and the label image (0 = floor).

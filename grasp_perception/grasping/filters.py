@@ -1,4 +1,5 @@
-"""Rejection filters: workspace, approach tilt, bin proximity and suction seal.
+"""
+Rejection filters: workspace, approach tilt, bin proximity and suction seal.
 
 Each check returns None when the grasp passes, or a short detail string naming
 the measured value when it fails; the pipeline attaches it to the candidate.
@@ -59,7 +60,8 @@ def check_bin(position_base: np.ndarray, config: BinConfig) -> str | None:
 
 def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
                position: np.ndarray, config: SuctionConfig) -> str | None:
-    """Check that a suction cup on ``plane`` at ``position`` would seal.
+    """
+    Check that a suction cup on ``plane`` at ``position`` would seal.
 
     All valid depth inside the cup's footprint (whatever object it belongs to)
     must lie within ``seal_tolerance_m`` of the plane for at least
@@ -68,11 +70,17 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
 
     Parameters
     ----------
-    depth : (H, W) float32, metres, NaN = invalid
-    intrinsics : CameraIntrinsics
-    plane : PlaneFit in the camera frame, normal towards the camera
-    position : (3,) grasp point, camera frame, metres
-    config : SuctionConfig
+    depth
+        (H, W) float32, metres, NaN = invalid
+    intrinsics
+        CameraIntrinsics
+    plane
+        PlaneFit in the camera frame, normal towards the camera
+    position
+        (3,) grasp point, camera frame, metres
+    config
+        SuctionConfig
+
     """
     position = np.asarray(position, dtype=np.float64)
     z = position[2]

@@ -1,4 +1,5 @@
-"""Grasp pixel of a mask: image-moment centroid projected onto the mask's skeleton.
+"""
+Grasp pixel of a mask: image-moment centroid projected onto the mask's skeleton.
 
 Second paper, section II-A: the centroid of a non-convex mask can fall outside the
 object, so it is moved to the closest point of the skeleton of (mask AND valid depth).
@@ -18,15 +19,18 @@ def _check_mask(mask: np.ndarray) -> np.ndarray:
 
 
 def mask_centroid(mask: np.ndarray) -> np.ndarray | None:
-    """Centroid ``(u, v)`` of a binary mask from its image moments.
+    """
+    Centroid ``(u, v)`` of a binary mask from its image moments.
 
     Parameters
     ----------
-    mask : (H, W) bool
+    mask
+        (H, W) bool
 
     Returns
     -------
     (2,) float64 pixel coordinates, or None for an empty mask.
+
     """
     mask = _check_mask(mask)
     m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
@@ -38,7 +42,8 @@ def mask_centroid(mask: np.ndarray) -> np.ndarray | None:
 def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
                          min_clearance_px: float = 0.0,
                          centroid: np.ndarray | None = None) -> np.ndarray | None:
-    """Project the mask centroid onto the skeleton of ``mask & valid``.
+    """
+    Project the mask centroid onto the skeleton of ``mask & valid``.
 
     Parameters
     ----------
@@ -57,6 +62,7 @@ def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
     Returns
     -------
     (2,) float64 ``(u, v)`` of a skeleton pixel, or None when the region is empty.
+
     """
     mask = _check_mask(mask)
     region = mask if valid is None else mask & _check_mask(valid)

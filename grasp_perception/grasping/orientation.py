@@ -8,11 +8,13 @@ import numpy as np
 
 
 def mask_major_axis(mask: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Major axis of a mask from the PCA of its pixel coordinates.
+    """
+    Major axis of a mask from the PCA of its pixel coordinates.
 
     Parameters
     ----------
-    mask : (H, W) bool
+    mask
+        (H, W) bool
 
     Returns
     -------
@@ -20,6 +22,7 @@ def mask_major_axis(mask: np.ndarray) -> tuple[np.ndarray, float] | None:
     ``(du, dv)`` in the image, signed so that ``du > 0`` (or ``dv > 0`` when
     vertical); ``elongation`` is the ratio of the two standard deviations (>= 1,
     near 1 when the axis is ill-defined, e.g. a disc).
+
     """
     mask = np.asarray(mask)
     if mask.ndim != 2:
@@ -38,7 +41,8 @@ def mask_major_axis(mask: np.ndarray) -> tuple[np.ndarray, float] | None:
 
 @dataclass(frozen=True)
 class HolePair:
-    """Two interior holes of a part (a crank): the big one and the small one.
+    """
+    Two interior holes of a part (a crank): the big one and the small one.
 
     ``axis`` points from the big hole's centre to the small one's (unit, image
     pixels); ``grasp_pixel`` is halfway between the two centres.
@@ -68,7 +72,8 @@ class HolePair:
 def find_hole_pair(mask: np.ndarray, *, min_hole_area_px: float = 12.0,
                    min_circularity: float = 0.6,
                    min_size_ratio: float = 1.15) -> HolePair | None:
-    """Find the two largest round interior holes of a mask.
+    """
+    Find the two largest round interior holes of a mask.
 
     Parameters
     ----------
@@ -85,6 +90,7 @@ def find_hole_pair(mask: np.ndarray, *, min_hole_area_px: float = 12.0,
     Returns
     -------
     HolePair or None when the mask does not have two such holes.
+
     """
     mask = np.asarray(mask)
     if mask.ndim != 2:

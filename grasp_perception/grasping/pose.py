@@ -1,4 +1,5 @@
-"""6-DoF suction grasp pose from a surface point, its normal and the part's major axis.
+"""
+6-DoF suction grasp pose from a surface point, its normal and the part's major axis.
 
 Convention (documented in the README): origin on the object surface; +Z is the
 approach direction, into the surface (minus the outward normal); +X is the
@@ -13,7 +14,8 @@ from ..camera import CameraIntrinsics, RigidTransform
 
 
 def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> np.ndarray:
-    """Rotation whose columns are the grasp frame's X, Y, Z axes.
+    """
+    Rotation whose columns are the grasp frame's X, Y, Z axes.
 
     Parameters
     ----------
@@ -22,6 +24,7 @@ def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> 
     major_axis : (3,) float, optional
         Preferred +X direction; it is projected on the tangent plane. When it is
         missing or parallel to the normal, a fixed perpendicular is used.
+
     """
     normal = np.asarray(normal, dtype=np.float64)
     n = np.linalg.norm(normal)
@@ -42,7 +45,8 @@ def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> 
 def image_axis_on_plane(pixel: np.ndarray, axis_2d: np.ndarray, plane: PlaneFit,
                         intrinsics: CameraIntrinsics, *, step_px: float = 10.0
                         ) -> np.ndarray | None:
-    """Lift an image direction at ``pixel`` to a 3-D direction on ``plane``.
+    """
+    Lift an image direction at ``pixel`` to a 3-D direction on ``plane``.
 
     Both ``pixel`` and ``pixel + step_px * axis_2d`` are cast as rays onto the
     plane; the difference of the hits is the 3-D direction (unit, camera frame),

@@ -1,4 +1,5 @@
-"""Approach normal of the surface around the grasp point (second paper, section II-A).
+"""
+Approach normal of the surface around the grasp point (second paper, section II-A).
 
 Voxel downsampling, the K nearest points to the grasp point, then a robust
 Theil-Sen plane fit. Theil-Sen regresses one coordinate on the two others, which
@@ -24,17 +25,20 @@ def _check_points(points: np.ndarray, name: str = 'points') -> np.ndarray:
 
 
 def voxel_downsample(points: np.ndarray, *, voxel_size: float) -> np.ndarray:
-    """Replace the points of each voxel by their centroid.
+    """
+    Replace the points of each voxel by their centroid.
 
     Parameters
     ----------
-    points : (N, 3) float, metres
+    points
+        (N, 3) float, metres
     voxel_size : float
         Voxel edge in metres; 0 returns the points unchanged.
 
     Returns
     -------
     (M, 3) float64, M <= N, one point per occupied voxel.
+
     """
     points = _check_points(points)
     if voxel_size < 0 or not np.isfinite(voxel_size):
@@ -52,13 +56,18 @@ def voxel_downsample(points: np.ndarray, *, voxel_size: float) -> np.ndarray:
 
 
 def k_nearest(points: np.ndarray, query: np.ndarray, *, k: int) -> np.ndarray:
-    """Return the ``k`` points nearest to ``query`` (all when fewer), nearest first.
+    """
+    Return the ``k`` points nearest to ``query`` (all when fewer), nearest first.
 
     Parameters
     ----------
-    points : (N, 3) float, metres
-    query : (3,) float, metres
-    k : int, >= 1
+    points
+        (N, 3) float, metres
+    query
+        (3,) float, metres
+    k
+        int, >= 1
+
     """
     points = _check_points(points)
     if k < 1:
@@ -73,7 +82,8 @@ def k_nearest(points: np.ndarray, query: np.ndarray, *, k: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PlaneFit:
-    """A plane ``normal . (x - point) = 0``.
+    """
+    A plane ``normal . (x - point) = 0``.
 
     ``normal`` is a unit (3,) vector, oriented towards the viewpoint given to
     the fit; ``point`` lies on the plane; ``residual_mad`` is the median absolute
@@ -106,13 +116,16 @@ def _orient(normal: np.ndarray, point: np.ndarray, viewpoint: np.ndarray) -> np.
 
 
 def lstsq_plane(points: np.ndarray, *, viewpoint: np.ndarray | None = None) -> PlaneFit:
-    """Least-squares (PCA) plane: the baseline the Theil-Sen fit is compared with.
+    """
+    Least-squares (PCA) plane: the baseline the Theil-Sen fit is compared with.
 
     Parameters
     ----------
-    points : (N, 3) float, metres, N >= 3
+    points
+        (N, 3) float, metres, N >= 3
     viewpoint : (3,) float, optional
         The normal is oriented towards it (default: the camera origin).
+
     """
     points = _check_points(points)
     if len(points) < 3:
@@ -144,7 +157,8 @@ def _spatial_median(x: np.ndarray, *, iterations: int = 30, tol: float = 1e-6) -
 def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
                     viewpoint: np.ndarray | None = None, refine: bool = True,
                     rng=None) -> PlaneFit:
-    """Robust plane by Theil-Sen regression in a local frame.
+    """
+    Robust plane by Theil-Sen regression in a local frame.
 
     The points are rotated into the frame of their principal axes (least
     variance along local Z), so the surface is a function ``z = a x + b y + c``
@@ -155,7 +169,8 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
 
     Parameters
     ----------
-    points : (N, 3) float, metres, N >= 3
+    points
+        (N, 3) float, metres, N >= 3
     n_subsets : int
         Random subsets drawn (all of them when N is small).
     viewpoint : (3,) float, optional
@@ -169,6 +184,7 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
     Returns
     -------
     PlaneFit
+
     """
     points = _check_points(points)
     n = len(points)
@@ -216,7 +232,8 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
 
 def _refine_on_inliers(points: np.ndarray, normal: np.ndarray, point: np.ndarray,
                        viewpoint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares on the points the robust plane explains (within 2.5 robust sigmas).
+    """
+    Least squares on the points the robust plane explains (within 2.5 robust sigmas).
 
     Theil-Sen locates the plane despite outliers but is statistically less
     efficient than least squares; refitting its inliers recovers the efficiency.

@@ -17,15 +17,20 @@ class Segmenter(Protocol):
 
     def segment(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
                 cell: CellGeometry | None = None) -> Segmentation:
-        """Segment the objects.
+        """
+        Segment the objects.
 
         Parameters
         ----------
-        rgb : (H, W, 3) uint8, RGB order
-        depth : (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
-        intrinsics : CameraIntrinsics of both images
+        rgb
+            (H, W, 3) uint8, RGB order
+        depth
+            (H, W) float32, metres, NaN = invalid, aligned to ``rgb``
+        intrinsics
+            CameraIntrinsics of both images
         cell : CellGeometry, optional
             The calibrated camera pose and bin, a prior a segmenter may use.
+
         """
         ...
 
