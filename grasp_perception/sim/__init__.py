@@ -1,0 +1,1 @@
+"""Synthetic RGB-D bin scenes with ground truth: shapes, drop simulation, rendering, noise."""
