@@ -409,6 +409,42 @@ def _pick_topics(reader: Any, path: Path, color_topic: str | None, depth_topic: 
     return color_topic, depth_topic, info_topic
 
 
+def find_rgbd_topics(path: str | Path, *, color_topic: str | None = None,
+                     depth_topic: str | None = None, info_topic: str | None = None
+                     ) -> tuple[str, str, str, int]:
+    """
+    Find a bag's colour, depth and camera_info topics and count its colour frames.
+
+    Topics given are checked; missing ones are found from the message types and
+    encodings when that is unambiguous.
+
+    Parameters
+    ----------
+    path
+        Bag directory or single .mcap/.db3 file.
+    color_topic, depth_topic, info_topic
+        Topics to use instead of searching.
+
+    Returns
+    -------
+    (color_topic, depth_topic, info_topic, colour message count)
+
+    Raises
+    ------
+    ValueError
+        Missing or corrupt bag, missing or ambiguous topics.
+
+    """
+    path = Path(path)
+    reader = _open_reader(path)
+    try:
+        topics = _pick_topics(reader, path, color_topic, depth_topic, info_topic)
+        count = sum(c.msgcount for c in reader.connections if c.topic == topics[0])
+    finally:
+        reader.close()
+    return (*topics, count)
+
+
 class _Synchroniser:
     """Pairs colour and depth by header stamp; attaches camera_info and ground truth."""
 

@@ -54,3 +54,16 @@ def test_bad_params_files(tmp_path):
         PipelineConfig.from_yaml(bad)
     with pytest.raises(ValueError, match='cannot read'):
         PipelineConfig.from_yaml(tmp_path / 'missing.yaml')
+
+
+def test_params_file_sections_match_as_rcl_does(tmp_path):
+    path = tmp_path / 'ns.yaml'
+    path.write_text('/**:\n  ros__parameters:\n    grasp: {knn_k: 40}\n'
+                    '/camera/grasp_perception_node:\n  ros__parameters:\n'
+                    '    grasp: {voxel_size_m: 0.004}\n'
+                    'other_node:\n  ros__parameters:\n    grasp: {knn_k: 7}\n')
+    c = PipelineConfig.from_yaml(path)
+    assert (c.grasp.knn_k, c.grasp.voxel_size_m) == (40, 0.004)
+    path.write_text('other_node:\n  ros__parameters:\n    grasp: {knn_k: 7}\n')
+    with pytest.raises(ValueError, match='no section for node'):
+        PipelineConfig.from_yaml(path)

@@ -70,7 +70,7 @@ def scene_difficulty(difficulty: str, index: int) -> str:
 
 
 def params_document(scene: Scene) -> dict:
-    """ROS params file content (``grasp_perception_node: ros__parameters:``) of a scene's cell."""
+    """ROS params file content (``/**/grasp_perception_node: ros__parameters:``) of a cell."""
     overrides = scene.config_overrides()
     PipelineConfig().replace(overrides)  # validates
     nested: dict = {}
@@ -80,7 +80,8 @@ def params_document(scene: Scene) -> dict:
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = [float(v) for v in value] if isinstance(value, tuple) else value
-    return {'grasp_perception_node': {'ros__parameters': nested}}
+    # '/**/' so that rcl applies it to the node in any namespace (e.g. /camera).
+    return {'/**/grasp_perception_node': {'ros__parameters': nested}}
 
 
 def coco_annotations(scene: Scene, image_id: int, first_ann_id: int) -> list[dict]:

@@ -1,0 +1,339 @@
+"""
+``grasp-perception process BAG -o OUT``: the node's pipeline over a rosbag2, no ROS graph.
+
+Every synchronised colour/depth frame of the bag goes through the same pipeline,
+with the same parameters file, as ``grasp_perception_node``. Written to ``OUT/``:
+
+- ``grasps.jsonl``: one JSON object per frame: ``stamp`` (s), ``frame_id`` (camera
+  frame), ``target_frame``, ``grasps`` (ranked, best first: ``position`` and
+  ``orientation`` [x, y, z, w] in ``target_frame``, ``position_camera``,
+  ``normal_camera``, ``pixel`` [u, v], ``score``), ``rejected`` (``pixel``,
+  ``reason``, ``detail``), ``timing_ms``, and ``truth`` when the bag carries
+  synthetic ground truth (see :func:`score_best`).
+- ``bag/``: a rosbag2 (mcap) with the input topics and the node's output topics
+  (``<ns>/grasp_perception_node/grasp_pose``, ``grasp_poses``, ``markers``), for
+  Foxglove or ``ros2 bag play``.
+
+Messages are built with the ``rosbags`` type store; rclpy is not needed.
+"""
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+from pathlib import Path
+import shutil
+import sys
+from typing import Any, Iterator
+
+import numpy as np
+
+from .bag import BagFrame, find_rgbd_topics, make_header, read_rgbd_frames, typestore
+from .camera import RigidTransform
+from .config import PipelineConfig
+from .pipeline import GraspPipeline
+from .types import GraspCandidate, PipelineResult, Segmentation
+
+NODE_NAME = 'grasp_perception_node'
+_BASE_DEFAULTS = {'string': '', 'bool': False, 'float32': 0.0, 'float64': 0.0}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``grasp-perception process``."""
+    parser.add_argument('bag', help='input rosbag2 directory (mcap or sqlite3)')
+    parser.add_argument('-o', '--out', required=True, type=Path,
+                        help='output directory: OUT/grasps.jsonl and OUT/bag (mcap)')
+    parser.add_argument('--params-file', type=Path,
+                        help='ROS params file of the node (default: built-in defaults)')
+    parser.add_argument('--color-topic', help='colour image topic (default: found in the bag)')
+    parser.add_argument('--depth-topic', help='aligned depth topic (default: found in the bag)')
+    parser.add_argument('--info-topic', help='camera_info topic (default: found in the bag)')
+    parser.add_argument('--gt-masks', action='store_true',
+                        help="use the bag's /ground_truth/instances instead of the segmenter")
+    parser.add_argument('--no-bag', action='store_true', help='write grasps.jsonl only')
+    parser.add_argument('--overwrite', action='store_true', help='replace an existing OUT')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+# -- results as JSON ------------------------------------------------------------------------
+
+def target_of(config: PipelineConfig, camera_frame: str) -> tuple[str, str]:
+    """``('base'|'camera', frame_id)`` of the poses, as the node resolves ``target_frame``."""
+    frames = config.frames
+    if not frames.target_frame or frames.target_frame == camera_frame:
+        return 'camera', camera_frame
+    if frames.target_frame == frames.base_frame:
+        return 'base', frames.target_frame
+    raise ValueError(f'frames.target_frame={frames.target_frame!r} is neither '
+                     f'frames.base_frame {frames.base_frame!r} nor the camera frame '
+                     f'{camera_frame!r}')
+
+
+def _floats(values: Any) -> list[float]:
+    return [float(v) for v in values]
+
+
+def grasp_json(candidate: GraspCandidate, target: str) -> dict:
+    """JSON of one accepted candidate with its pose in the ``target`` ('base'/'camera')."""
+    pose = candidate.pose_base if target == 'base' else candidate.pose_camera
+    return {'position': _floats(pose.translation), 'orientation': _floats(pose.quaternion),
+            'position_camera': _floats(candidate.position_camera),
+            'normal_camera': _floats(candidate.normal_camera),
+            'pixel': _floats(candidate.pixel), 'score': float(candidate.score)}
+
+
+def frame_json(frame: BagFrame, result: PipelineResult, config: PipelineConfig) -> dict:
+    """Build the JSON line of one processed frame."""
+    kind, target = target_of(config, frame.frame_id)
+    out = {'stamp': frame.stamp_ns * 1e-9, 'stamp_ns': int(frame.stamp_ns),
+           'frame_id': frame.frame_id, 'target_frame': target,
+           'grasps': [grasp_json(c, kind) for c in result.accepted],
+           'rejected': [{'pixel': [float(v) if np.isfinite(v) else None for v in c.pixel],
+                         'reason': c.reason.value, 'detail': c.detail}
+                        for c in result.rejected],
+           'timing_ms': {k: round(float(v), 3) for k, v in result.timing_ms.items()}}
+    truth = score_best(frame, result)
+    if truth is not None:
+        out['truth'] = truth
+    return out
+
+
+def score_best(frame: BagFrame, result: PipelineResult, *, height_tolerance_m: float = 0.005
+               ) -> dict | None:
+    """
+    Score the best grasp against the bag's synthetic ground truth (None without it).
+
+    Returns ``object`` (instance id under the grasp pixel, 0 = bin), ``unoccluded``,
+    ``highest`` (its visible top within ``height_tolerance_m`` of the highest visible
+    object), ``surface_error_mm`` (distance from the grasp point to the true surface
+    point along the pixel's ray) and ``normal_error_deg`` (approach axis vs. the true
+    outward normal).
+    """
+    if frame.ground_truth is None or frame.gt_instances is None or result.best is None:
+        return None
+    best = result.best
+    u, v = (int(round(x)) for x in best.pixel)
+    h, w = frame.gt_instances.shape
+    if not (0 <= u < w and 0 <= v < h):
+        return None
+    objects = {o['id']: o for o in frame.ground_truth.get('objects', [])}
+    oid = int(frame.gt_instances[v, u])
+    obj = objects.get(oid)
+    tops = [o['top_z'] for o in objects.values() if o.get('top_z') is not None
+            and o.get('pixel_count', 0) > 0]
+    out: dict[str, Any] = {
+        'object': oid, 'unoccluded': bool(obj is not None and not obj['occluded']),
+        'highest': bool(obj is not None and obj.get('top_z') is not None and tops
+                        and obj['top_z'] >= max(tops) - height_tolerance_m)}
+    if frame.gt_depth is not None and np.isfinite(frame.gt_depth[v, u]):
+        surface = frame.intrinsics.backproject(best.pixel[0], best.pixel[1],
+                                               frame.gt_depth[v, u])
+        out['surface_error_mm'] = float(np.linalg.norm(best.position_camera - surface) * 1e3)
+    if frame.gt_normals is not None and np.all(np.isfinite(frame.gt_normals[v, u])):
+        approach = best.pose_camera.rotation[:, 2]
+        cos = float(np.clip(-approach @ frame.gt_normals[v, u], -1.0, 1.0))
+        out['normal_error_deg'] = float(np.degrees(np.arccos(cos)))
+    return out
+
+
+# -- results as rosbags messages ------------------------------------------------------------
+
+def default_message(msgtype: str) -> Any:
+    """Build a rosbags message of ``msgtype`` with every field zero, empty or default."""
+    store = typestore()
+    _, fields = store.fielddefs[msgtype]
+    values = {name: _default_value(store, node) for name, node in fields}
+    return store.types[msgtype](**values)
+
+
+def _default_value(store: Any, node: tuple) -> Any:
+    kind, detail = node
+    name = getattr(kind, 'name', str(kind))
+    if name == 'NAME':
+        return default_message(detail)
+    if name == 'BASE':
+        base = detail[0]
+        return _BASE_DEFAULTS.get(base, 0)
+    inner, length = detail
+    if getattr(inner[0], 'name', '') == 'BASE' and inner[1][0] not in ('string', 'bool'):
+        return np.zeros(length if name == 'ARRAY' else 0, dtype=_numpy_type(inner[1][0]))
+    if name == 'ARRAY':
+        return [_default_value(store, inner) for _ in range(length)]
+    return []
+
+
+def _numpy_type(base: str) -> Any:
+    return {'float32': np.float32, 'float64': np.float64, 'byte': np.uint8,
+            'char': np.uint8, 'octet': np.uint8}.get(base, np.dtype(base) if base[:3] in (
+                'int', 'uin') else np.float64)
+
+
+def _pose_msg(pose: RigidTransform) -> Any:
+    msg = default_message('geometry_msgs/msg/Pose')
+    msg.position.x, msg.position.y, msg.position.z = _floats(pose.translation)
+    q = pose.quaternion
+    (msg.orientation.x, msg.orientation.y, msg.orientation.z,
+     msg.orientation.w) = _floats(q)
+    return msg
+
+
+def grasp_messages(frame: BagFrame, result: PipelineResult, config: PipelineConfig, *,
+                   namespace: str) -> list[tuple[str, str, Any]]:
+    """``(topic, msgtype, message)`` the node would publish for this frame."""
+    kind, target = target_of(config, frame.frame_id)
+    poses = [c.pose_base if kind == 'base' else c.pose_camera for c in result.accepted]
+    prefix = f'{namespace.rstrip("/")}/{NODE_NAME}'
+    out = []
+    if poses:
+        msg = default_message('geometry_msgs/msg/PoseStamped')
+        msg.header = make_header(frame.stamp_ns, target)
+        msg.pose = _pose_msg(poses[0])
+        out.append((f'{prefix}/grasp_pose', 'geometry_msgs/msg/PoseStamped', msg))
+    array = default_message('geometry_msgs/msg/PoseArray')
+    array.header = make_header(frame.stamp_ns, target)
+    array.poses = [_pose_msg(p) for p in poses]
+    out.append((f'{prefix}/grasp_poses', 'geometry_msgs/msg/PoseArray', array))
+    markers = default_message('visualization_msgs/msg/MarkerArray')
+    clear = default_message('visualization_msgs/msg/Marker')
+    clear.header, clear.ns, clear.action = make_header(frame.stamp_ns, target), 'grasps', 3
+    markers.markers = [clear]
+    store = typestore().types
+    for rank, pose in enumerate(poses):
+        tip = pose.translation
+        tail = tip - 0.06 * pose.rotation[:, 2]
+        shade = rank / max(len(poses) - 1, 1)
+        arrow = default_message('visualization_msgs/msg/Marker')
+        arrow.header, arrow.ns, arrow.id = make_header(frame.stamp_ns, target), 'grasps', 2 * rank
+        arrow.type, arrow.action = 0, 0
+        arrow.pose.orientation.w = 1.0
+        arrow.points = [store['geometry_msgs/msg/Point'](*_floats(p)) for p in (tail, tip)]
+        arrow.scale.x, arrow.scale.y, arrow.scale.z = 0.004, 0.008, 0.012
+        arrow.color = store['std_msgs/msg/ColorRGBA'](float(shade), 1.0 - 0.7 * shade, 0.1, 1.0)
+        label = default_message('visualization_msgs/msg/Marker')
+        label.header, label.ns = make_header(frame.stamp_ns, target), 'grasps'
+        label.id, label.type, label.text = 2 * rank + 1, 9, str(rank + 1)
+        label.pose.position.x, label.pose.position.y, label.pose.position.z = _floats(tail)
+        label.pose.orientation.w = 1.0
+        label.scale.z = 0.02
+        label.color = store['std_msgs/msg/ColorRGBA'](1.0, 1.0, 1.0, 1.0)
+        markers.markers += [arrow, label]
+    out.append((f'{prefix}/markers', 'visualization_msgs/msg/MarkerArray', markers))
+    return out
+
+
+def namespace_of(color_topic: str) -> str:
+    """Namespace a node must run in to see ``color_topic`` as ``color/image_raw``."""
+    suffix = '/color/image_raw'
+    return color_topic[:-len(suffix)] if color_topic.endswith(suffix) else ''
+
+
+# -- the command ----------------------------------------------------------------------------
+
+def process_bag(bag: Path, out: Path, *, config: PipelineConfig, color_topic: str | None = None,
+                depth_topic: str | None = None, info_topic: str | None = None,
+                gt_masks: bool = False, write_bag: bool = True, progress: bool = True
+                ) -> dict:
+    """Process every frame of ``bag`` into ``out``; returns a summary dict."""
+    from rosbags.highlevel import AnyReader
+    from tqdm import tqdm
+
+    color_topic, depth_topic, info_topic, total = find_rgbd_topics(
+        bag, color_topic=color_topic, depth_topic=depth_topic, info_topic=info_topic)
+    namespace = namespace_of(color_topic)
+    pipeline = GraspPipeline(config)
+    out.mkdir(parents=True, exist_ok=True)
+    outputs: list[tuple[int, str, str, bytes]] = []
+    frames = with_grasp = 0
+    truths = []
+    store = typestore()
+    frames_iter = read_rgbd_frames(bag, color_topic=color_topic, depth_topic=depth_topic,
+                                   info_topic=info_topic, slop_s=config.node.sync_slop_s)
+    with open(out / 'grasps.jsonl', 'w') as jsonl:
+        bar = tqdm(frames_iter, total=total, unit='frame', disable=not progress,
+                   desc='process', file=sys.stderr)
+        for frame in bar:
+            segmentation = None
+            if gt_masks:
+                if frame.gt_instances is None:
+                    raise ValueError(f'--gt-masks: frame at {frame.stamp:.6f} s has no '
+                                     '/ground_truth/instances')
+                segmentation = Segmentation.from_label_image(frame.gt_instances)
+            result = pipeline.process(frame.rgb, frame.depth, frame.intrinsics,
+                                      segmentation=segmentation)
+            line = frame_json(frame, result, config)
+            jsonl.write(json.dumps(line) + '\n')
+            frames += 1
+            with_grasp += bool(result.accepted)
+            if 'truth' in line:
+                truths.append(line['truth'])
+            if write_bag:
+                for topic, msgtype, msg in grasp_messages(frame, result, config,
+                                                          namespace=namespace):
+                    outputs.append((frame.stamp_ns, topic, msgtype,
+                                    bytes(store.serialize_cdr(msg, msgtype))))
+            bar.set_postfix(grasps=len(result.accepted))
+    if write_bag:
+        _write_bag(Path(bag), out / 'bag', outputs, AnyReader)
+    summary = {'frames': frames, 'frames_with_grasp': with_grasp,
+               'color_topic': color_topic, 'depth_topic': depth_topic,
+               'info_topic': info_topic}
+    if truths:
+        summary['truth'] = {
+            'scored_frames': len(truths),
+            'unoccluded_highest': float(np.mean([t['unoccluded'] and t['highest']
+                                                 for t in truths])),
+            'normal_error_deg_median': float(np.nanmedian(
+                [t.get('normal_error_deg', np.nan) for t in truths])),
+        }
+    return summary
+
+
+def _write_bag(source: Path, target: Path, outputs: list, any_reader: type) -> None:
+    """Copy ``source``'s messages and merge ``outputs`` in by time into an mcap bag."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    store = typestore()
+    with any_reader([source], default_typestore=store) as reader, \
+            Writer(target, version=Writer.VERSION_LATEST,
+                   storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {}
+        for conn in reader.connections:
+            if conn.msgtype not in store.types or conn.topic in conns:
+                continue
+            conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype,
+                                                      typestore=store)
+        for _, topic, msgtype, _ in outputs:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+        copied: Iterator = ((t, conn.topic, raw) for conn, t, raw in reader.messages(
+            connections=[c for c in reader.connections if c.topic in conns]))
+        produced = ((t, topic, raw) for t, topic, _, raw in outputs)
+        for t, topic, raw in heapq.merge(copied, produced, key=lambda item: item[0]):
+            writer.write(conns[topic], t, raw)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``grasp-perception process``."""
+    config = PipelineConfig.from_yaml(args.params_file) if args.params_file else PipelineConfig()
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        if not args.overwrite:
+            raise ValueError(f'{out} exists and is not empty (use --overwrite)')
+        for name in ('grasps.jsonl', 'bag'):
+            path = out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+    summary = process_bag(Path(args.bag), out, config=config, color_topic=args.color_topic,
+                          depth_topic=args.depth_topic, info_topic=args.info_topic,
+                          gt_masks=args.gt_masks, write_bag=not args.no_bag,
+                          progress=not args.no_progress)
+    print(f'{summary["frames"]} frames, {summary["frames_with_grasp"]} with a grasp '
+          f'-> {out / "grasps.jsonl"}' + ('' if args.no_bag else f', {out / "bag"}'))
+    if 'truth' in summary:
+        t = summary['truth']
+        print(f'ground truth: best grasp on an unoccluded highest object in '
+              f'{t["unoccluded_highest"]:.0%} of {t["scored_frames"]} frames, median normal '
+              f'error {t["normal_error_deg_median"]:.2f} deg')
+    return 0

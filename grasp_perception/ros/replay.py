@@ -1,0 +1,251 @@
+"""
+``grasp-perception replay BAG``: publish a rosbag2 into the ROS graph.
+
+The bag (mcap or sqlite3) is read with ``rosbags`` and its serialised messages are
+published as they are (no deserialisation), at their recorded timing scaled by
+``--rate``. ``--wait-subscribers N`` holds the first message until every published
+topic has N matched subscriptions (DDS discovery takes a few seconds here), so no
+frame is lost to discovery. ``--restamp`` rewrites header stamps to the publish time
+(for latency measurements); colour and depth of one frame keep a common stamp.
+"""
+from __future__ import annotations
+
+import argparse
+from collections import OrderedDict
+import importlib
+from pathlib import Path
+import threading
+import time
+from typing import Callable, Iterator, Sequence
+
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
+
+from .conversions import header_stamp_ns, with_header_stamp
+
+PublishHook = Callable[[str, bytes, int], None]
+
+
+def parse_remaps(items: Sequence[str] | None) -> dict[str, str]:
+    """``['OLD:=NEW', ...]`` to ``{OLD: NEW}``; a malformed item raises ValueError."""
+    remaps = {}
+    for item in items or ():
+        old, sep, new = item.partition(':=')
+        if not sep or not old or not new:
+            raise ValueError(f'remap {item!r} is not OLD:=NEW')
+        remaps[old] = new
+    return remaps
+
+
+def message_class(msgtype: str) -> type:
+    """Import the rclpy message class of ``pkg/msg/Name`` (ValueError if not installed)."""
+    pkg, kind, name = (msgtype.split('/') + ['', ''])[:3]
+    try:
+        return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+    except (ImportError, AttributeError, ValueError):
+        raise ValueError(f'message type {msgtype!r} is not installed') from None
+
+
+def _has_header_first(cls: type) -> bool:
+    fields = list(cls.get_fields_and_field_types().values())
+    return bool(fields) and fields[0] == 'std_msgs/Header'
+
+
+class BagPlayer:
+    """
+    Publishes a rosbag2 through ``node``'s publishers.
+
+    Parameters
+    ----------
+    node : the rclpy node that owns the publishers
+    bag : bag directory (mcap or sqlite3)
+    rate : playback speed factor (> 0)
+    topics : only these bag topics (default: all)
+    remap : ``{bag_topic: published_topic}``
+    qos : ``'reliable'`` (keep last 10) or ``'sensor'`` (best effort, sensor-data QoS)
+    restamp : rewrite leading ``std_msgs/Header`` stamps to the wall-clock publish time
+    on_publish : called as ``on_publish(topic, data, stamp_ns)`` after each publish
+
+    """
+
+    def __init__(self, node: Node, bag: str | Path, *, rate: float = 1.0,
+                 topics: Sequence[str] | None = None, remap: dict[str, str] | None = None,
+                 qos: str = 'reliable', restamp: bool = False,
+                 on_publish: PublishHook | None = None) -> None:
+        """Open the bag and create one publisher per topic."""
+        from rosbags.highlevel import AnyReader
+
+        if not rate > 0:
+            raise ValueError(f'rate must be > 0, got {rate}')
+        if qos not in ('reliable', 'sensor'):
+            raise ValueError(f"qos must be 'reliable' or 'sensor', got {qos!r}")
+        self.path = Path(bag)
+        if not self.path.exists():
+            raise ValueError(f'bag {self.path} does not exist')
+        self.rate = float(rate)
+        self.restamp = restamp
+        self.on_publish = on_publish
+        self._reader = AnyReader([self.path])
+        try:
+            self._reader.open()
+        except Exception as exc:  # rosbags raises many types for damaged bags
+            raise ValueError(f'cannot open bag {self.path}: {exc}') from exc
+        if not self._reader.is2:
+            raise ValueError(f'{self.path} is not a rosbag2')
+        available = {c.topic: c.msgtype for c in self._reader.connections}
+        missing = sorted(set(topics or ()) - set(available))
+        if missing:
+            raise ValueError(f'topics {missing} are not in {self.path}; it has '
+                             f'{sorted(available)}')
+        remap = remap or {}
+        unknown = sorted(set(remap) - set(available))
+        if unknown:
+            raise ValueError(f'remapped topics {unknown} are not in {self.path}')
+        self._connections = [c for c in self._reader.connections
+                             if topics is None or c.topic in topics]
+        self.skipped: list[str] = []
+        if topics is None:
+            # Without --topics, topics of types not installed here are left out.
+            for conn in list(self._connections):
+                try:
+                    message_class(conn.msgtype)
+                except ValueError:
+                    self._connections.remove(conn)
+                    self.skipped.append(f'{conn.topic} [{conn.msgtype}]')
+        profile = (qos_profile_sensor_data if qos == 'sensor'
+                   else QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
+        self.publishers = {}
+        self._stampable = {}
+        for conn in self._connections:
+            if conn.topic in self.publishers:
+                continue
+            cls = message_class(conn.msgtype)
+            self.publishers[conn.topic] = node.create_publisher(
+                cls, remap.get(conn.topic, conn.topic), profile)
+            self._stampable[conn.topic] = _has_header_first(cls)
+        self._stamps: OrderedDict[int, int] = OrderedDict()
+        self.published = 0
+        # A loop restarts one frame period after the last message, not at once.
+        counts = [c.msgcount for c in self._connections]
+        span = self._reader.end_time - self._reader.start_time
+        self.loop_gap_s = span * 1e-9 / max(max(counts, default=1) - 1, 1) / self.rate
+
+    def flush(self, timeout_s: float = 5.0) -> None:
+        """Wait until reliable subscribers acknowledged everything (before exiting)."""
+        from rclpy.duration import Duration
+        for pub in self.publishers.values():
+            pub.wait_for_all_acked(Duration(seconds=timeout_s))
+
+    def close(self) -> None:
+        """Close the bag."""
+        self._reader.close()
+
+    def wait_for_subscribers(self, count: int, *, timeout_s: float = 30.0,
+                             stop: threading.Event | None = None) -> bool:
+        """Wait until every publisher has ``count`` matched subscriptions; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not all(p.get_subscription_count() >= count for p in self.publishers.values()):
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                return False
+            time.sleep(0.05)
+        return True
+
+    def _messages(self) -> Iterator[tuple[str, int, bytes]]:
+        for conn, log_ns, raw in self._reader.messages(connections=self._connections):
+            yield conn.topic, int(log_ns), bytes(raw)
+
+    def _restamp(self, data: bytes) -> tuple[bytes, int]:
+        original = header_stamp_ns(data)
+        new = self._stamps.get(original)
+        if new is None:
+            new = self._stamps[original] = time.time_ns()
+            while len(self._stamps) > 1000:
+                self._stamps.popitem(last=False)
+        return with_header_stamp(data, new), new
+
+    def play(self, *, loop: bool = False, stop: threading.Event | None = None) -> int:
+        """Publish the bag with its recorded timing; returns the messages published."""
+        stop = stop or threading.Event()
+        while not stop.is_set():
+            self._stamps.clear()
+            start_wall = time.monotonic()
+            first_log = None
+            sent = 0
+            for topic, log_ns, data in self._messages():
+                if first_log is None:
+                    first_log = log_ns
+                due = start_wall + (log_ns - first_log) * 1e-9 / self.rate
+                while not stop.is_set():
+                    wait = due - time.monotonic()
+                    if wait <= 0:
+                        break
+                    stop.wait(min(wait, 0.1))
+                if stop.is_set():
+                    break
+                stamp = -1
+                if self.restamp and self._stampable[topic] and len(data) >= 12:
+                    data, stamp = self._restamp(data)
+                self.publishers[topic].publish(data)
+                sent += 1
+                self.published += 1
+                if self.on_publish is not None:
+                    self.on_publish(topic, data, stamp)
+            if not loop or sent == 0:
+                break
+            stop.wait(self.loop_gap_s)
+        return self.published
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``grasp-perception replay``."""
+    parser.add_argument('bag', help='rosbag2 directory (mcap or sqlite3)')
+    parser.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
+    parser.add_argument('--loop', action='store_true', help='play again from the start')
+    parser.add_argument('--topics', nargs='+', metavar='TOPIC',
+                        help='publish only these bag topics')
+    parser.add_argument('--remap', action='append', metavar='OLD:=NEW', default=[],
+                        help='publish bag topic OLD as NEW (repeatable)')
+    parser.add_argument('--wait-subscribers', type=int, default=0, metavar='N',
+                        help='before the first message, wait until every published topic '
+                        'has N matched subscribers')
+    parser.add_argument('--wait-timeout', type=float, default=60.0, metavar='S',
+                        help='give up waiting for subscribers after S seconds')
+    parser.add_argument('--qos', choices=('reliable', 'sensor'), default='reliable',
+                        help='publisher QoS: reliable, or best-effort sensor data')
+    parser.add_argument('--restamp', action='store_true',
+                        help='rewrite header stamps to the publish time')
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the replayer; returns 0, or 1 when subscribers never matched."""
+    import rclpy
+
+    remap = parse_remaps(args.remap)
+    if args.wait_subscribers < 0:
+        raise ValueError(f'--wait-subscribers {args.wait_subscribers} must be >= 0')
+    rclpy.init(args=[])
+    node = Node('grasp_perception_replay')
+    player = None
+    try:
+        player = BagPlayer(node, args.bag, rate=args.rate, topics=args.topics, remap=remap,
+                           qos=args.qos, restamp=args.restamp)
+        log = node.get_logger()
+        if args.wait_subscribers and not player.wait_for_subscribers(
+                args.wait_subscribers, timeout_s=args.wait_timeout):
+            counts = {t: p.get_subscription_count() for t, p in player.publishers.items()}
+            log.error(f'subscribers did not match within {args.wait_timeout} s: {counts}')
+            return 1
+        if player.skipped:
+            log.warn(f'message types not installed, not published: {player.skipped}')
+        log.info(f'playing {args.bag}: {len(player.publishers)} topics at rate {args.rate}')
+        count = player.play(loop=args.loop)
+        player.flush()
+        log.info(f'published {count} messages')
+        return 0
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        if player is not None:
+            player.close()
+        node.destroy_node()
+        rclpy.try_shutdown()

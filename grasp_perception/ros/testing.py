@@ -1,0 +1,210 @@
+"""
+Helpers for tests and benchmarks that run the node as a real process over real DDS.
+
+:class:`Proc` starts a child process (the node, the replayer) on a private
+``ROS_DOMAIN_ID`` limited to localhost, and always stops it. :class:`Client` is an
+rclpy node of the calling process, spun in a background thread, that records what
+it receives and waits for conditions instead of sleeping.
+"""
+from __future__ import annotations
+
+from collections import defaultdict
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+
+def private_domain_id(offset: int) -> int:
+    """Pick a ROS domain id unlikely to clash with concurrent runs (0 <= offset < 5)."""
+    if not 0 <= offset < 5:
+        raise ValueError(f'offset must be in 0..4, got {offset}')
+    return 10 + (os.getpid() % 40) * 5 + offset
+
+
+#: Fast DDS profile for 1 MB images over best-effort QoS on one host. With the default
+#: transports, half of the 640x480 frames of a 10 Hz best-effort stream are lost here
+#: (UDP fragments overflow the default socket buffer); a large shared-memory segment
+#: carries them whole. docs/node.md shows the same profile for deployments.
+# The large-data Fast DDS profile the project ships (see the README); tests and the
+# benchmark run from a source checkout, where it lies in config/.
+FASTDDS_PROFILE_FILE = Path(__file__).resolve().parents[2] / 'config' / 'fastdds.xml'
+
+
+def fastdds_profile_path() -> str:
+    """Return the path of the shipped Fast DDS profile (config/fastdds.xml)."""
+    if not FASTDDS_PROFILE_FILE.exists():
+        raise FileNotFoundError(f'Fast DDS profile {FASTDDS_PROFILE_FILE} is missing')
+    return str(FASTDDS_PROFILE_FILE)
+
+
+def configure_environ(env: dict, domain_id: int) -> dict:
+    """
+    Set the domain, localhost-only discovery and the large-data DDS profile in ``env``.
+
+    A Fast DDS profile already named in ``env`` is kept.
+    """
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
+    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', fastdds_profile_path())
+    return env
+
+
+def ros_env(domain_id: int) -> dict[str, str]:
+    """Environment of a child process on ``domain_id`` (see :func:`configure_environ`)."""
+    return configure_environ(dict(os.environ), domain_id)
+
+
+def node_command(*ros_args: str, namespace: str | None = None) -> list[str]:
+    """Command line of the node run from this interpreter (no console script needed)."""
+    cmd = [sys.executable, '-m', 'grasp_perception.ros.node', '--ros-args']
+    if namespace:
+        cmd += ['-r', f'__ns:={namespace}']
+    return cmd + list(ros_args)
+
+
+def replay_command(bag: str | Path, *options: str) -> list[str]:
+    """Command line of ``grasp-perception replay`` run from this interpreter."""
+    return [sys.executable, '-m', 'grasp_perception.cli', 'replay', str(bag), *options]
+
+
+class Proc:
+    """A child process with its output in ``log_path``; stopped with SIGINT, then killed."""
+
+    def __init__(self, cmd: Sequence[str], *, domain_id: int, log_path: str | Path) -> None:
+        """Start ``cmd`` on ``domain_id``."""
+        self.cmd = list(cmd)
+        self.log_path = Path(log_path)
+        self._log = open(self.log_path, 'w')
+        self.popen = subprocess.Popen(self.cmd, env=ros_env(domain_id), stdout=self._log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+
+    def output(self) -> str:
+        """Everything the process wrote so far."""
+        if not self._log.closed:
+            self._log.flush()
+        return self.log_path.read_text(errors='replace')
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to end; its return code."""
+        return self.popen.wait(timeout=timeout)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """Interrupt (like Ctrl-C), then kill if it does not end in ``timeout`` s."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=timeout)
+        self._log.close()
+        return self.popen.returncode
+
+    def __enter__(self) -> 'Proc':
+        """Return the running process."""
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        """Stop the process."""
+        self.stop()
+
+
+class Client:
+    """
+    An rclpy node in this process, on its own context and domain, spun in a thread.
+
+    ``subscribe(topic, type)`` records every message as ``(receive_time_ns, msg)``
+    in ``received[topic]``.
+    """
+
+    def __init__(self, name: str, *, domain_id: int) -> None:
+        """Create the node and start spinning it."""
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+
+        # The DDS settings are read when the participant is created, from this process's
+        # environment.
+        configure_environ(os.environ, domain_id)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
+        self.executor.add_node(self.node)
+        self.received: dict[str, list] = defaultdict(list)
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def subscribe(self, topic: str, msg_type: type, *, qos: Any = None) -> Any:
+        """Record the messages of ``topic``."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        qos = qos or QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+        def store(msg: Any) -> None:
+            with self._lock:
+                self.received[topic].append((time.time_ns(), msg))
+        return self.node.create_subscription(msg_type, topic, store, qos)
+
+    def messages(self, topic: str) -> list:
+        """Return the messages received on ``topic`` so far (without receive times)."""
+        with self._lock:
+            return [m for _, m in self.received[topic]]
+
+    def clear(self, topic: str | None = None) -> None:
+        """Forget what was received (on one topic, or all)."""
+        with self._lock:
+            if topic is None:
+                self.received.clear()
+            else:
+                self.received[topic].clear()
+
+    def call(self, client: Any, request: Any, timeout: float = 30.0) -> Any:
+        """Call a service and wait for the response (raises TimeoutError)."""
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f'service {client.srv_name} did not answer in {timeout} s')
+        return future.result()
+
+    def close(self) -> None:
+        """Stop spinning and shut the context down."""
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+        self._thread.join(timeout=5.0)
+
+
+def wait_until(predicate: Callable[[], Any], *, timeout: float, what: str,
+               procs: Sequence[Proc] = (), interval: float = 0.05) -> Any:
+    """
+    Poll ``predicate`` until it returns something truthy; TimeoutError names ``what``.
+
+    A process in ``procs`` that ends early fails the wait at once, with its output.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value:
+            return value
+        for proc in procs:
+            if proc.popen.poll() is not None:
+                raise RuntimeError(f'{proc.cmd[2:4]} exited with {proc.popen.returncode} '
+                                   f'while waiting for {what}:\n{proc.output()[-3000:]}')
+        if time.monotonic() > deadline:
+            tails = '\n'.join(p.output()[-2000:] for p in procs)
+            raise TimeoutError(f'timed out after {timeout} s waiting for {what}\n{tails}')
+        time.sleep(interval)
