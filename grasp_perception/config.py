@@ -1,4 +1,5 @@
-"""The pipeline's configuration: frozen dataclasses, the single source of parameter names.
+"""
+The pipeline's configuration: frozen dataclasses, the single source of parameter names.
 
 Every leaf field carries a description and a range in its metadata. The ROS node
 declares one parameter per leaf, named by its dotted path (``grasp.knn_k``), and
@@ -14,10 +15,11 @@ from typing import Any, Iterator
 import numpy as np
 
 
-def param(default: Any, description: str, *, min: float | None = None,
-          max: float | None = None, choices: tuple | None = None,
+def param(default: Any, description: str, *, min: float | None = None,  # noqa: A002
+          max: float | None = None,  # noqa: A002
+          choices: tuple | None = None,
           length: int | None = None) -> Any:
-    """A config field with its documentation and allowed range."""
+    """Declare a config field with its documentation and allowed range."""
     meta = {'description': description, 'min': min, 'max': max,
             'choices': choices, 'length': length}
     if isinstance(default, (list, tuple)):
@@ -33,18 +35,47 @@ class DepthSegmenterConfig:
         0.008, 'Points closer than this to the fitted bin floor are background (m).',
         min=0.0005, max=0.1)
     depth_edge_m: float = param(
-        0.006, 'Depth jump between neighbouring pixels (per metre of range) that separates '
-        'two objects (m/m).', min=0.0005, max=0.2)
+        0.004, 'Depth jump between neighbouring pixels off the local surface (per metre of '
+        'range) that separates two objects (m/m).', min=0.0005, max=0.2)
     normal_edge_deg: float = param(
-        35.0, 'Angle between neighbouring surface normals that marks an edge (deg).',
-        min=1.0, max=90.0)
+        20.0, 'Angle between the surface normals on either side of a sharp crease that '
+        'marks an edge (deg).', min=1.0, max=90.0)
     color_edge: float = param(
-        0.0, 'Colour gradient (0-1 units) that also separates regions; 0 disables.',
+        0.08, 'Lab colour gradient (0-1 units) that also separates regions; 0 disables.',
         min=0.0, max=1.0)
     min_area_px: int = param(150, 'Smallest region kept as an object (pixels).',
                              min=1, max=1000000)
-    smoothing_px: int = param(2, 'Median filter radius applied to depth first (pixels).',
-                              min=0, max=10)
+    smoothing_px: int = param(2, 'Median filter radius applied to depth first: 0 off, '
+                              '1 (3x3) or 2 (5x5) (pixels).', min=0, max=2)
+    downsample: int = param(
+        2, 'Geometry runs on every n-th pixel (speed); masks are refined against the floor '
+        'at full resolution.', min=1, max=4)
+    normal_radius_px: int = param(
+        4, 'Half window of the box filter behind the surface normals, and the spacing of '
+        'normal-crease tests (full-resolution pixels).', min=1, max=30)
+    min_seed_px: int = param(
+        30, 'Edge-free fragments smaller than this are grown over, not kept (pixels).',
+        min=1, max=100000)
+    grow_px: int = param(
+        6, 'Regions grow this far over edges and invalid depth (pixels).', min=0, max=50)
+    wall_margin_m: float = param(
+        0.008, 'Points within this of the bin footprint (the floor rectangle) are bin (m); '
+        '0 keeps only the floor as background.', min=0.0, max=0.1)
+    merge_min_boundary_px: int = param(
+        8, 'Regions sharing a shorter boundary are never merged (pixel pairs).',
+        min=1, max=100000)
+    merge_max_concave: float = param(
+        0.3, 'Regions are merged only if less than this share of their boundary is a '
+        'concave crease.', min=0.0, max=1.0)
+    merge_max_chroma: float = param(
+        0.04, 'Regions are merged only if the rgb chromaticity across their boundary '
+        'differs by less than this.', min=0.0, max=1.0)
+    merge_convex_deg: float = param(
+        55.0, 'Regions meeting at a convex crease sharper than this (the faces of one '
+        'object) are merged (deg).', min=1.0, max=180.0)
+    merge_enclosed: float = param(
+        0.4, 'Regions of different colour are still merged when their shared boundary is '
+        'more than this share of the smaller outline (labels, tape).', min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
@@ -54,8 +85,9 @@ class MaskRCNNConfig:
     weights: str = param('', 'Path of the Mask R-CNN weights (state_dict or safetensors).')
     arch: str = param('resnet50_fpn', 'Backbone architecture.',
                       choices=('resnet50_fpn', 'resnet50_fpn_v2', 'mobilenet_v3_fpn'))
-    input: str = param('rgb', 'Network input: colour, depth as 3 channels, or both.',
-                       choices=('rgb', 'depth', 'rgbd'))
+    input: str = param(  # noqa: A003
+        'rgb', 'Network input: colour, depth as 3 channels, or both.',
+        choices=('rgb', 'depth', 'rgbd'))
     device: str = param('auto', 'Torch device.', choices=('auto', 'cpu', 'cuda'))
     score_threshold: float = param(0.5, 'Detections below this score are dropped.',
                                    min=0.0, max=1.0)
@@ -166,13 +198,33 @@ class BinConfig:
 
 
 @dataclass(frozen=True)
+class NodeConfig:
+    """Settings of the ROS node only (the ROS-free core ignores them)."""
+
+    mode: str = param('continuous', 'continuous: process the newest frame whenever one '
+                      'arrives; on_demand: only when ~/compute_grasp is called.',
+                      choices=('continuous', 'on_demand'))
+    sync_slop_s: float = param(0.02, 'Largest stamp difference of a colour and a depth image '
+                               'paired into one frame (s).', min=0.0, max=1.0)
+    sync_queue_size: int = param(10, 'Unpaired images kept per stream by the synchroniser.',
+                                 min=1, max=1000)
+    service_timeout_s: float = param(2.0, 'How long ~/compute_grasp waits for a frame when '
+                                     'none has arrived yet (s).', min=0.0, max=60.0)
+    diagnostics_period_s: float = param(1.0, 'Period of the /diagnostics status (s).',
+                                        min=0.05, max=60.0)
+    log_throttle_s: float = param(5.0, 'Shortest interval between two logs of the same '
+                                  'per-frame problem (s).', min=0.0, max=3600.0)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     suction: SuctionConfig = field(default_factory=SuctionConfig)
     frames: FramesConfig = field(default_factory=FramesConfig)
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
-    bin: BinConfig = field(default_factory=BinConfig)
+    bin: BinConfig = field(default_factory=BinConfig)  # noqa: A003
+    node: NodeConfig = field(default_factory=NodeConfig)
 
     def __post_init__(self) -> None:
         for name, value, meta in iter_leaves(self):
@@ -192,13 +244,20 @@ class PipelineConfig:
         return {name: value for name, value, _ in iter_leaves(self)}
 
     def replace(self, updates: dict[str, Any]) -> 'PipelineConfig':
-        """A copy with dotted-name ``updates`` applied and validated."""
+        """Return a copy with dotted-name ``updates`` applied and validated."""
         return from_flat({**self.to_flat(), **updates})
 
     @classmethod
     def from_yaml(cls, path: str | Path, *, node_name: str = 'grasp_perception_node'
                   ) -> 'PipelineConfig':
-        """Load a ROS 2 params file (``node: ros__parameters: ...``) or a plain nested dict."""
+        """
+        Load a ROS 2 params file, matching node keys as rcl does, or a plain nested dict.
+
+        Sections whose key is ``/**``, ``/*``, ``node_name`` or ``/<ns>/node_name``
+        (``/**/node_name`` included) are merged in file order. A file without
+        ``ros__parameters`` sections is read as the parameters themselves.
+
+        """
         import yaml
         try:
             data = yaml.safe_load(Path(path).read_text()) or {}
@@ -208,11 +267,18 @@ class PipelineConfig:
             raise ValueError(f'params file {path} is not valid YAML: {exc}') from exc
         if not isinstance(data, dict):
             raise ValueError(f'params file {path} must hold a mapping')
-        for key in (node_name, f'/{node_name}', '/**'):
-            if isinstance(data.get(key), dict) and 'ros__parameters' in data[key]:
-                data = data[key]['ros__parameters']
-                break
-        return from_flat(flatten(data))
+        sections = [value['ros__parameters'] or {} for key, value in data.items()
+                    if isinstance(value, dict) and 'ros__parameters' in value
+                    and (key in ('/**', '/*') or str(key).rsplit('/', 1)[-1] == node_name)]
+        if not sections and any(isinstance(v, dict) and 'ros__parameters' in v
+                                for v in data.values()):
+            raise ValueError(f'params file {path} has no section for node {node_name!r}')
+        merged: dict[str, Any] = {}
+        for section in sections or [data]:
+            if not isinstance(section, dict):
+                raise ValueError(f'params file {path}: ros__parameters must be a mapping')
+            merged.update(flatten(section))
+        return from_flat(merged)
 
 
 def flatten(data: dict, prefix: str = '') -> dict[str, Any]:
@@ -238,7 +304,7 @@ def iter_leaves(obj: Any, prefix: str = '') -> Iterator[tuple[str, Any, dict]]:
 
 
 def leaf_specs(cls: type = PipelineConfig) -> list[tuple[str, Any, dict]]:
-    """``(name, default, metadata)`` of every leaf of a config class."""
+    """List ``(name, default, metadata)`` of every leaf of a config class."""
     return list(iter_leaves(cls()))
 
 
@@ -314,3 +380,31 @@ def _build(cls: type, merged: dict[str, Any], prefix: str) -> Any:
 
 def _field_class(cls: type, name: str) -> type:
     return type(getattr(cls(), name))
+
+
+def params_yaml(config: PipelineConfig | None = None, *,
+                node_name: str = '/**/grasp_perception_node') -> str:
+    """Render the ROS 2 params file of ``config`` (default: the defaults), commented."""
+    import json
+    config = config or PipelineConfig()
+    # '/**/name' applies in any namespace; a bare 'name' only in the root one.
+    lines = [f'{node_name}:', '  ros__parameters:']
+    open_path: list[str] = []
+    for name, value, meta in iter_leaves(config):
+        *groups, leaf = name.split('.')
+        common = 0
+        while common < min(len(groups), len(open_path)) and groups[common] == open_path[common]:
+            common += 1
+        for depth, group in enumerate(groups[common:], start=common):
+            lines.append('    ' + '  ' * depth + f'{group}:')
+        open_path = groups
+        indent = '    ' + '  ' * len(groups)
+        rng = ''
+        if meta.get('choices'):
+            rng = f' One of {", ".join(meta["choices"])}.'
+        elif meta.get('min') is not None:
+            rng = f' Range [{meta["min"]}, {meta["max"]}].'
+        lines.append(f'{indent}# {meta["description"]}{rng}')
+        shown = list(value) if isinstance(value, tuple) else value
+        lines.append(f'{indent}{leaf}: {json.dumps(shown)}')
+    return '\n'.join(lines) + '\n'
