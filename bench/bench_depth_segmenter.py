@@ -1,7 +1,9 @@
-"""Benchmark of the weight-free depth segmenter: milliseconds per 640x480 frame.
+"""
+Benchmark of the weight-free depth segmenter: milliseconds per 640x480 frame.
 
 Prints the median and 90th percentile over generated bin scenes (easy and medium), on
-one OpenCV thread (the pipeline's budget is 10 Hz on 2 cores), for the default config
+one OpenCV thread (the pipeline's budget is 10 Hz on 2 cores), with the calibrated cell
+as the pipeline passes it, for the default config
 and, as the baseline run in the same process, the same segmenter at full resolution
 (``downsample=1``).
 
@@ -14,20 +16,21 @@ import dataclasses
 import time
 
 import cv2
-from grasp_perception.config import DepthSegmenterConfig
+from grasp_perception.config import BinConfig, DepthSegmenterConfig
 from grasp_perception.segmentation.depth import DepthSegmenter
 from grasp_perception.sim.scene import generate_scene
+from grasp_perception.types import CellGeometry
 import numpy as np
 
 
 def time_segmenter(segmenter: DepthSegmenter, frames: list, repeats: int) -> np.ndarray:
     """Milliseconds of each ``segment`` call over ``frames`` (each run ``repeats`` times)."""
     out = []
-    for rgb, depth, intrinsics in frames:
-        segmenter.segment(rgb, depth, intrinsics)  # warm caches
+    for rgb, depth, intrinsics, cell in frames:
+        segmenter.segment(rgb, depth, intrinsics, cell=cell)  # warm caches
         for _ in range(repeats):
             t = time.perf_counter()
-            segmenter.segment(rgb, depth, intrinsics)
+            segmenter.segment(rgb, depth, intrinsics, cell=cell)
             out.append((time.perf_counter() - t) * 1e3)
     return np.asarray(out)
 
@@ -51,7 +54,11 @@ def main() -> None:
         frames = []
         for i in range(args.scenes):
             s = generate_scene(rng=args.seed + i, difficulty=difficulty)
-            frames.append((s.rgb, s.depth, s.intrinsics))
+            # The calibrated cell, as the pipeline passes it every frame.
+            cell = CellGeometry(s.camera_to_base, BinConfig(
+                center_xyz=tuple(s.bin.center_xyz), yaw_deg=float(s.bin.yaw_deg),
+                inner_size=tuple(s.bin.inner_size)))
+            frames.append((s.rgb, s.depth, s.intrinsics, cell))
         results = {name: time_segmenter(DepthSegmenter(cfg), frames, args.repeats)
                    for name, cfg in configs.items()}
         base = np.median(results['full-res baseline'])

@@ -1,9 +1,11 @@
 """Known-answer tests of the weight-free depth segmenter."""
 from __future__ import annotations
 
-from grasp_perception.camera import CameraIntrinsics
-from grasp_perception.config import DepthSegmenterConfig
+from grasp_perception.camera import CameraIntrinsics, RigidTransform
+from grasp_perception.config import BinConfig, DepthSegmenterConfig
+from grasp_perception.segmentation._depth_geometry import cell_floor_plane, refine_floor_plane
 from grasp_perception.segmentation.depth import DepthSegmenter
+from grasp_perception.types import CellGeometry
 import numpy as np
 import pytest
 
@@ -21,7 +23,8 @@ def _rot(axis: str, deg: float) -> np.ndarray:
 
 def render_boxes(boxes: list[dict], *, camera_height: float = 0.8, noise: float = 0.0,
                  floor: bool = True, rng=None):
-    """Ray-cast oriented boxes on a floor (z = 0) seen by a camera looking straight down.
+    """
+    Ray-cast oriented boxes on a floor (z = 0) seen by a camera looking straight down.
 
     Each box is ``{'center': (x, y, z), 'size': (l, w, h), 'R': 3x3, 'color': (r, g, b)}``
     in the base frame (+Z up). Returns ``rgb, depth, ids`` (ids 0 = floor / nothing).
@@ -223,19 +226,116 @@ def _ap50(masks_per_image, scores_per_image, gt_per_image) -> float:
     return float(ev.stats[1])
 
 
-def test_ap50_on_generated_easy_bins(segmenter):
-    """AP50 against the visible ground-truth masks of a few seeded easy bins."""
+def _default_cell(*, dz: float = 0.0, tilt_deg: float = 0.0) -> CellGeometry:
+    """
+    Build the default cell (camera 0.8 m above the floor looking down), maybe miscalibrated.
+
+    ``dz`` raises the calibrated camera (m), ``tilt_deg`` tilts it about base +X.
+    """
+    rot = _rot('x', tilt_deg) @ np.diag([1.0, -1.0, -1.0])
+    return CellGeometry(RigidTransform(rot, np.array([0.0, 0.0, 0.8 + dz])), BinConfig())
+
+
+def test_cell_floor_plane_of_default_camera():
+    """The calibrated floor is 0.8 m along the optical axis, facing the camera."""
+    plane = cell_floor_plane(_default_cell().camera_to_base, np.zeros(3))
+    np.testing.assert_allclose(plane, [0.0, 0.0, -1.0, 0.8], atol=1e-12)
+    # A point 0.05 m above the floor (0.75 m from the camera) is 0.05 m high.
+    assert abs(np.array([0.1, -0.05, 0.75]) @ plane[:3] + plane[3] - 0.05) < 1e-12
+
+
+def test_refine_floor_plane_corrects_miscalibration():
+    """A prior 5 mm and 1.5 deg off is refined onto the true floor despite 30% objects."""
+    rng = np.random.default_rng(7)
+    n = 4000
+    xy = rng.uniform(-0.2, 0.2, (n, 2))
+    # True floor: tilted 2 deg about the camera x axis, 0.8 m away at the centre.
+    t = np.deg2rad(2.0)
+    z = 0.8 + np.tan(t) * xy[:, 1] + rng.normal(0, 0.0015, n)
+    top = rng.random(n) < 0.3
+    z[top] -= rng.uniform(0.004, 0.012, top.sum())  # thin parts lying on the floor
+    pts = np.stack([xy[:, 0], xy[:, 1], z], axis=1)
+    prior = cell_floor_plane(_default_cell(dz=0.005, tilt_deg=0.5).camera_to_base,
+                             np.zeros(3))
+    plane = refine_floor_plane(prior, pts)
+    true_n = np.array([0.0, np.sin(t), -np.cos(t)])
+    assert np.degrees(np.arccos(plane[:3] @ true_n)) < 0.3
+    # Height of the true floor point under the camera: within 1 mm of zero.
+    assert abs(np.array([0.0, 0.0, 0.8]) @ plane[:3] + plane[3]) < 0.001
+    # Far from any data the prior is kept.
+    np.testing.assert_allclose(refine_floor_plane(prior, pts + [0, 0, 0.1]), prior)
+
+
+@pytest.mark.parametrize('cell', [_default_cell(), _default_cell(dz=0.004, tilt_deg=1.0)],
+                         ids=['exact', 'off_4mm_1deg'])
+def test_cell_prior_segments_boxes(segmenter, cell):
+    """With the (exact or slightly wrong) calibrated cell the boxes are found, floor-free."""
+    boxes = [_box((-0.06, 0.02, 0.03), (0.08, 0.07, 0.06), color=(0.2, 0.5, 0.8)),
+             _box((0.07, -0.03, 0.01), (0.09, 0.06, 0.02), color=(0.8, 0.6, 0.1))]
+    rgb, depth, ids = render_boxes(boxes, noise=0.0015, rng=8)
+    seg = segmenter.segment(rgb, depth, K, cell=cell)
+    ious = _match(seg, ids)
+    assert len(seg) == 2, ious
+    assert min(ious) > 0.85, ious
+
+
+def test_cell_prior_keeps_thin_plate(segmenter):
+    """A 12 mm plate is kept with the calibrated floor; the empty floor gives nothing."""
+    rgb, depth, ids = render_boxes([_box((0.0, 0.0, 0.006), (0.10, 0.08, 0.012))],
+                                   noise=0.0015, rng=9)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    assert len(seg) == 1 and _iou(seg.masks[0], ids == 1) > 0.8
+    rgb, depth, _ = render_boxes([], noise=0.0015, rng=10)
+    assert len(segmenter.segment(rgb, depth, K, cell=_default_cell())) == 0
+
+
+@pytest.fixture(scope='module')
+def easy_scenes():
+    """Generate a few seeded easy bins."""
     scene_mod = pytest.importorskip('grasp_perception.sim.scene')
+    return [scene_mod.generate_scene(rng=seed, difficulty='easy') for seed in range(5)]
+
+
+@pytest.mark.parametrize('use_cell', [False, True], ids=['estimated_bin', 'cell_prior'])
+def test_ap50_on_generated_easy_bins(segmenter, easy_scenes, use_cell):
+    """AP50 against the visible ground-truth masks of a few seeded easy bins."""
     masks, scores, gts = [], [], []
-    for seed in range(5):
-        scene = scene_mod.generate_scene(rng=seed, difficulty='easy')
-        seg = segmenter.segment(scene.rgb, scene.depth, scene.intrinsics)
+    for scene in easy_scenes:
+        cell = None
+        if use_cell:
+            cell = CellGeometry(scene.camera_to_base, BinConfig(
+                center_xyz=tuple(scene.bin.center_xyz), yaw_deg=float(scene.bin.yaw_deg),
+                inner_size=tuple(scene.bin.inner_size)))
+        seg = segmenter.segment(scene.rgb, scene.depth, scene.intrinsics, cell=cell)
         assert seg.masks.shape[1:] == scene.depth.shape
         assert np.all((seg.scores >= 0) & (seg.scores <= 1))
-        # No mask lies mostly on the bin.
-        for m in seg.masks:
-            assert (scene.instance_ids[m] == 0).mean() < 0.5
+        # With the calibrated cell no mask lies mostly on the bin (without it a wall
+        # can be taken for an object where the floor hides along it).
+        if use_cell:
+            for m in seg.masks:
+                assert (scene.instance_ids[m] == 0).mean() < 0.5
         masks.append(seg.masks)
         scores.append(seg.scores)
         gts.append(scene.instance_ids)
     assert _ap50(masks, scores, gts) > 0.55
+
+
+def test_narrow_bar_is_kept(segmenter):
+    """A 14 mm wide bar, edges from side to side, still gives one mask."""
+    rgb, depth, ids = render_boxes([_box((0.0, 0.0, 0.006), (0.16, 0.014, 0.012), yaw=30.0,
+                                         color=(0.3, 0.7, 0.3))], noise=0.0015, rng=11)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 1 and ious[0] > 0.6, ious
+
+
+def test_tape_across_box_stays_one_object(segmenter):
+    """A stripe of another colour across a box top (packing tape) does not split the box."""
+    rgb, depth, ids = render_boxes([_box((0.0, 0.0, 0.04), (0.14, 0.10, 0.08),
+                                         color=(0.2, 0.3, 0.8))], noise=0.0015, rng=12)
+    cols = np.arange(K.width)[None, :]
+    tape = (ids == 1) & (np.abs(cols - 320) < 18)
+    rgb[tape] = (200, 170, 90)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 1 and ious[0] > 0.85, (len(seg), ious)

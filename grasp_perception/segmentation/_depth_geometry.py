@@ -1,4 +1,5 @@
-"""Geometry steps of the depth segmenter: filling, points, normals, support plane, bin.
+"""
+Geometry steps of the depth segmenter: filling, points, normals, support plane, bin.
 
 Vector images are kept as tuples of three (H, W) float32 planes (x, y, z): per-channel
 arithmetic on contiguous planes is several times faster than on (H, W, 3) arrays.
@@ -12,7 +13,8 @@ Planes = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
 def fill_invalid(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fill invalid pixels (normalised box convolution) so that filters do not smear NaN.
+    """
+    Fill invalid pixels (normalised box convolution) so that filters do not smear NaN.
 
     Returns
     -------
@@ -20,6 +22,7 @@ def fill_invalid(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.n
         take the farthest valid depth
     solid : (H, W) bool, ``valid`` plus the small holes (at least half of their 5x5
         neighbourhood valid), which are treated as measured
+
     """
     z = np.where(valid, depth, 0.0).astype(np.float32)
     if valid.all():
@@ -63,7 +66,8 @@ def dot(a: Planes, b: Planes) -> np.ndarray:
 
 
 def smoothed_normals(points: Planes, *, radius: int) -> Planes:
-    """Compute unit normals facing the camera from central differences of box-filtered points.
+    """
+    Compute unit normals facing the camera from central differences of box-filtered points.
 
     ``radius`` is the half window of the box filter and the half spacing of the
     differences (pixels).
@@ -95,25 +99,36 @@ def _diff(p: np.ndarray, r: int, axis: int) -> np.ndarray:
 def fit_support_plane(points: np.ndarray, *, threshold: float, iterations: int = 200,
                       max_tilt_deg: float = 12.0, border: np.ndarray | None = None,
                       max_border: float = 0.1, seed: int = 0) -> np.ndarray | None:
-    """RANSAC plane of the bin floor: a large plane facing the camera with nothing under it.
-
-    Parameters
-    ----------
-    points : (N, 3) float, camera optical frame (m)
-    threshold : inlier distance (m)
-    max_tilt_deg : planes whose normal is farther than this from the optical axis are
-        skipped (bin walls).
-    border : (M, 3) float, optional
-        Points near the image border: a plane holding more than ``max_border`` of them
-        (within half the threshold) is the table around the bin, not its floor.
+    """
+    RANSAC plane of the bin floor: a large plane facing the camera with nothing under it.
 
     The score of a plane is its inlier count minus twice the number of points more than
     ``2 * threshold`` below it.
+
+    Parameters
+    ----------
+    points : (N, 3) float
+        Candidate points, camera optical frame (m).
+    threshold : float
+        Inlier distance (m).
+    iterations : int
+        RANSAC hypotheses.
+    max_tilt_deg : float
+        Planes whose normal is farther than this from the optical axis are skipped
+        (bin walls).
+    border : (M, 3) float, optional
+        Points near the image border: a plane holding more than ``max_border`` of them
+        (within half the threshold) is the table around the bin, not its floor.
+    max_border : float
+        Largest share of ``border`` a floor plane may hold.
+    seed : int
+        Seed of the hypothesis sampling.
 
     Returns
     -------
     (4,) float64 ``[a, b, c, d]`` with unit normal towards the camera, so that
     ``points @ [a, b, c] + d`` is the height above the plane (m); None if no plane.
+
     """
     points = np.asarray(points, dtype=np.float64)
     if border is not None:
@@ -166,7 +181,8 @@ def plane_height(plane: np.ndarray, z: np.ndarray, ray_x: np.ndarray,
 
 def bin_footprint(points: Planes, floor: np.ndarray, plane: np.ndarray, *,
                   margin: float) -> np.ndarray | None:
-    """(H, W) bool: points whose projection on the floor lies inside the bin's footprint.
+    """
+    (H, W) bool: points whose projection on the floor lies inside the bin's footprint.
 
     The footprint is the minimum-area rectangle of the floor pixels in the plane's
     coordinates, shrunk by ``margin`` (m): the walls stand on its border, the rim and
@@ -188,3 +204,139 @@ def bin_footprint(points: Planes, floor: np.ndarray, plane: np.ndarray, *,
     lu = du * c + dv * s
     lv = -du * s + dv * c
     return (np.abs(lu) < w / 2 - margin) & (np.abs(lv) < h / 2 - margin)
+
+
+def cell_floor_plane(camera_to_base, bin_center: np.ndarray) -> np.ndarray:
+    """
+    Bin floor plane in the camera optical frame from the calibrated cell.
+
+    Parameters
+    ----------
+    camera_to_base : RigidTransform
+        Camera optical frame -> base frame (base +Z up).
+    bin_center : (3,) float
+        Centre of the bin floor in the base frame (m).
+
+    Returns
+    -------
+    (4,) float64 ``[a, b, c, d]`` as :func:`fit_support_plane` gives it: unit normal
+    (base +Z in the camera frame) and ``points @ [a, b, c] + d`` the height (m).
+
+    """
+    rot = np.asarray(camera_to_base.rotation, dtype=np.float64)
+    t = np.asarray(camera_to_base.translation, dtype=np.float64)
+    n = rot.T @ np.array([0.0, 0.0, 1.0])
+    p = rot.T @ (np.asarray(bin_center, dtype=np.float64) - t)
+    return np.append(n, -n @ p)
+
+
+def refine_floor_plane(prior: np.ndarray, points: np.ndarray, *, search_m: float = 0.015,
+                       max_shift_m: float = 0.02, max_tilt_deg: float = 4.0
+                       ) -> np.ndarray:
+    """
+    Robust plane fit on the points near a prior floor plane (calibration errors).
+
+    Parameters
+    ----------
+    prior : (4,) float
+        Floor plane ``[a, b, c, d]`` (unit normal towards the camera).
+    points : (N, 3) float
+        Candidate floor points, camera optical frame (m).
+    search_m : float
+        Points within this of the prior start the fit (m).
+    max_shift_m : float
+        A fit that moves the floor under the image centre by more than this is refused.
+    max_tilt_deg : float
+        A fit that tilts the normal by more than this is refused.
+
+    Returns
+    -------
+    (4,) float64 refined plane, or ``prior`` when too few points support a fit or the fit
+    is refused.
+
+    """
+    prior = np.asarray(prior, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    plane = prior
+    tol = search_m
+    for _ in range(4):
+        res = points @ plane[:3] + plane[3]
+        inl = points[np.abs(res) < tol]
+        if len(inl) < 200:
+            return prior
+        c = inl.mean(axis=0)
+        _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
+        n = vt[2] if vt[2] @ prior[:3] > 0 else -vt[2]
+        plane = np.append(n, -n @ c)
+        r = inl @ n + plane[3]
+        # Objects lie above the floor only: the spread below it is the sensor noise.
+        below = r[r < 0]
+        sigma = np.sqrt(np.mean(below ** 2)) if len(below) > 20 else tol / 3.0
+        tol = float(np.clip(2.5 * sigma, 0.002, search_m))
+    tilt = np.degrees(np.arccos(np.clip(plane[:3] @ prior[:3], -1.0, 1.0)))
+    # Compare the two planes' heights along the optical axis.
+    shift = abs(plane[3] / plane[2] - prior[3] / prior[2]) if abs(plane[2]) > 1e-6 else np.inf
+    if tilt > max_tilt_deg or shift > max_shift_m:
+        return prior
+    return plane
+
+
+def cell_footprint(points: Planes, normals: Planes, valid: np.ndarray, camera_to_base,
+                   bin_center: np.ndarray, bin_yaw_deg: float, bin_size: np.ndarray, *,
+                   margin: float, search_m: float = 0.03) -> np.ndarray:
+    """
+    (H, W) bool: points inside the calibrated bin's inner footprint.
+
+    Each wall's position is refined from the steep points found within ``search_m`` of
+    its calibrated position (the outer 80th percentile, since object faces next to a
+    wall lie inside it), then the footprint is shrunk by ``margin`` (m).
+
+    Parameters
+    ----------
+    points : (H, W) float32 planes
+        Points, camera optical frame (m).
+    normals : (H, W) float32 planes
+        Unit normals, camera optical frame.
+    valid : (H, W) bool
+        Measured pixels.
+    camera_to_base : RigidTransform
+        Camera optical frame -> base frame.
+    bin_center : (3,) float
+        Bin floor centre in the base frame (m).
+    bin_yaw_deg : float
+        Bin rotation about base +Z (deg).
+    bin_size : (3,) float
+        Inner length, width and wall height (m).
+    margin : float
+        Shrink of the footprint (m).
+    search_m : float
+        How far from its calibrated position a wall is looked for (m).
+
+    """
+    rot = np.asarray(camera_to_base.rotation, dtype=np.float64)
+    t = np.asarray(camera_to_base.translation, dtype=np.float64)
+    yaw = np.deg2rad(bin_yaw_deg)
+    # Camera frame -> bin frame (floor centre, x along the bin's length, +Z up).
+    rz = np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0],
+                   [0.0, 0.0, 1.0]])
+    m = rz @ rot
+    o = rz @ (t - np.asarray(bin_center, dtype=np.float64))
+    q = [sum(np.float32(m[i, j]) * points[j] for j in range(3)) + np.float32(o[i])
+         for i in range(3)]
+    up = sum(np.float32(m[2, j]) * normals[j] for j in range(3))
+    half = np.asarray(bin_size[:2], dtype=np.float64) / 2.0
+    wall_h = float(bin_size[2])
+    steep = valid & (np.abs(up) < 0.3) & (q[2] > 0.015) & (q[2] < wall_h - 0.01)
+    limits = []
+    for axis in (0, 1):
+        other = q[1 - axis]
+        along = np.abs(other) < half[1 - axis] - 0.02
+        for sign in (1.0, -1.0):
+            c = sign * q[axis]
+            near = steep & along & (np.abs(c - half[axis]) < search_m)
+            vals = c[near]
+            limits.append(float(np.percentile(vals, 80)) if len(vals) >= 30
+                          else float(half[axis]))
+    inside = ((q[0] < limits[0] - margin) & (-q[0] < limits[1] - margin)
+              & (q[1] < limits[2] - margin) & (-q[1] < limits[3] - margin))
+    return inside

@@ -1,4 +1,5 @@
-"""Weight-free instance segmentation of bin scenes from depth (and colour).
+"""
+Weight-free instance segmentation of bin scenes from depth (and colour).
 
 The segmenter needs no learned weights, so it is the pipeline's default on a fresh
 machine. The geometry runs on every ``downsample``-th pixel (320x240 for a 640x480 frame
@@ -7,20 +8,32 @@ by default), all vectorised (OpenCV / numpy, no per-pixel Python):
 1. Depth clean-up: invalid pixels filled by normalised convolution (small holes count as
    measured, larger ones never seed a region), then a 5x5 median filter.
 2. Per-pixel 3-D points (camera optical frame) and normals from the box-filtered points.
-3. Support plane: RANSAC over the central part of the image, planes within 12 deg of the
-   optical axis, scored by inliers minus points below the plane, and refused when they hold
-   the image border (the table around the bin). Its inliers are background, and so is
-   everything outside the bin's footprint (the minimum-area rectangle of the inner floor
-   and the foot of the walls): walls, rim and table.
+3. Support plane and bin footprint. With the calibrated cell (``cell``, as the pipeline
+   passes it): the bin floor plane transformed into the camera frame, refined by a robust
+   fit on the points near it inside the bin (calibration a few mm / degrees off), and
+   the bin's inner rectangle with each wall's position refined on the steep points near
+   it. Without it: RANSAC over the central part of the image, planes within 12 deg of
+   the optical axis, scored by inliers minus points below the plane, refused when they
+   hold the image border (the table around the bin), and the minimum-area rectangle of
+   the inner floor and the foot of the walls. Points outside the footprint (walls, rim,
+   table) are background, and so is the floor: points less than 3 sigma of this frame's
+   floor noise above it (sigma from the smoothed floor's spread below the plane), at
+   least 4 mm and at most ``support_distance_m``, so that thin parts stay.
 4. Edges: depth steps measured off the local surface on both sides (so steep faces are not
-   cut), sharp normal creases (a smooth cylinder or sphere is not cut), colour edges.
+   cut), sharp normal creases (a smooth cylinder or sphere is not cut) and colour edges,
+   both thinned to their ridge so that they do not eat narrow parts.
 5. Regions: connected components of the eroded edge-free foreground, grown back over the
-   edges and invalid pixels to the nearest region.
+   edges and invalid pixels to the nearest region; measured foreground blobs that no
+   seed reached (rings, crank arms, small spheres) become regions of their own.
 6. Merging of neighbouring regions whose shared boundary has no depth step, no concave
    crease, and either no crease or a sharp convex one (the faces of one object), with
-   similar chromaticity unless the boundary is most of one region's outline (a label).
-7. Full-resolution masks (the floor test repeated per pixel); the score is the share of a
-   mask's outline that stands clear above its surroundings, damped for small masks.
+   similar chromaticity unless the boundary is most of one region's outline (a label),
+   or the region is a stripe between two regions of one colour (packing tape). Two flat
+   upward-facing regions on one plane (per-region least-squares planes) count as
+   crease-free whatever the smeared normals at their boundary say.
+7. Full-resolution masks: a pixel is floor when its raw depth and the smoothed depth
+   around it both say so; the score is the share of a mask's outline that stands clear
+   above its surroundings, damped for small masks.
 """
 from __future__ import annotations
 
@@ -28,21 +41,25 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ._depth_geometry import (bin_footprint, dot, fill_invalid, fit_support_plane,
-                              plane_height, Planes, point_planes, rays, smoothed_normals)
-from ._depth_regions import boundary_scores, grow_labels, merge_regions, pair_statistics
+from ._depth_geometry import (bin_footprint, cell_floor_plane, cell_footprint, dot,
+                              fill_invalid, fit_support_plane, plane_height, Planes,
+                              point_planes, rays, refine_floor_plane, smoothed_normals)
+from ._depth_regions import (boundary_scores, grow_labels, merge_regions, pair_statistics,
+                             region_planes)
 from ..camera import CameraIntrinsics, check_depth
 from ..config import DepthSegmenterConfig
 from ..types import CellGeometry, Segmentation
 
 
 class DepthSegmenter:
-    """Class-agnostic instance segmenter from depth (and colour), no weights.
+    """
+    Class-agnostic instance segmenter from depth (and colour), no weights.
 
     Parameters
     ----------
     config : DepthSegmenterConfig
         Thresholds (see the dataclass for units and ranges).
+
     """
 
     name = 'depth'
@@ -50,25 +67,33 @@ class DepthSegmenter:
     def __init__(self, config: DepthSegmenterConfig | None = None) -> None:
         """Keep the config (defaults when None); nothing to load."""
         self.config = config if config is not None else DepthSegmenterConfig()
-        #: Debug images of the last frame (support mask, edges, labels), for inspection.
+        #: Debug images of the last frame (processing resolution: background, edges,
+        #: labels, height above the floor, seeds, bin footprint), for inspection.
         self.debug: dict[str, np.ndarray] = {}
 
     def segment(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
                 cell: CellGeometry | None = None) -> Segmentation:
-        """Segment the objects of one RGB-D frame.
+        """
+        Segment the objects of one RGB-D frame.
 
         Parameters
         ----------
-        rgb : (H, W, 3) uint8, RGB order
-        depth : (H, W) float32, metres, NaN (or <= 0) = invalid, aligned to ``rgb``
-        intrinsics : CameraIntrinsics of both images
+        rgb : (H, W, 3) uint8
+            Colour image, RGB order.
+        depth : (H, W) float32
+            Depth (m), NaN (or <= 0) = invalid, aligned to ``rgb``.
+        intrinsics : CameraIntrinsics
+            Intrinsics of both images.
         cell : CellGeometry, optional
-            Calibrated camera pose and bin (not used yet).
+            Calibrated camera pose and bin: the floor plane and the bin's inner
+            footprint are taken from it (refined on the frame); estimated from the
+            frame alone when None.
 
         Returns
         -------
         Segmentation
             One mask per object, none on the bin; scores in [0, 1].
+
         """
         rgb = np.asarray(rgb)
         depth = np.asarray(depth)
@@ -99,41 +124,33 @@ class DepthSegmenter:
         r = max(1, int(round(cfg.normal_radius_px / f)))
         area_px = 1.0 / (f * f)
 
+        measured = valid
         z, valid = fill_invalid(depth_s, valid)
         if cfg.smoothing_px > 0:
             z = cv2.medianBlur(z, 5 if cfg.smoothing_px >= 2 else 3)
         points = point_planes(z, ray_x, ray_y)
         normals = smoothed_normals(points, radius=r)
 
-        # The bin is under the camera: its floor is the large plane of the central part of
-        # the image with nothing below it that does not reach the image border (the table
-        # outside the bin does). RANSAC keeps a wide inlier band against far-range noise.
-        step = max(1, 4 // f)
-        h, w = z.shape
-        win = (slice(int(0.2 * h), int(0.8 * h), step), slice(int(0.2 * w), int(0.8 * w), step))
-        band = np.zeros((h, w), bool)
-        bh, bw = max(1, h // 25), max(1, w // 25)
-        band[:bh] = band[-bh:] = True
-        band[:, :bw] = band[:, -bw:] = True
-        band &= valid
-        cloud = np.stack([p[win][valid[win]] for p in points], axis=1)
-        border = np.stack([p[band][::7] for p in points], axis=1)
-        plane = fit_support_plane(cloud, threshold=max(cfg.support_distance_m, 0.008),
-                                  border=border)
-        if plane is None:
-            return Segmentation.empty(shape)
-        height = plane_height(plane, z, ray_x, ray_y)
-        floor = valid & (height < cfg.support_distance_m)
-        inside = None
-        if cfg.wall_margin_m > 0:
-            # The footprint is spanned by the floor and the foot of the walls (steep surfaces
-            # next to the floor), so that a floor hidden by objects along a wall still
-            # reaches that wall.
-            base = _inner_floor(floor & (height > -0.5 * cfg.support_distance_m))
-            up = sum(np.float32(c) * nc for c, nc in zip(plane[:3], normals))
-            walls = valid & (np.abs(up) < 0.3) & (height > 0.01) & (height < 0.12)
-            inside = bin_footprint(points, base | (walls & _near(base, 3 * r)), plane,
-                                   margin=cfg.wall_margin_m)
+        if cell is not None:
+            plane, inside = self._cell_bin(cell, z, points, normals, valid, ray_x, ray_y)
+            height = plane_height(plane, z, ray_x, ray_y)
+            floor = valid & (height < cfg.support_distance_m)
+        else:
+            found = self._estimated_bin(z, points, normals, valid, ray_x, ray_y, r)
+            if found is None:
+                return Segmentation.empty(shape)
+            plane, height, floor, inside = found
+        # The floor test adapts to the sensor noise of this frame (it grows with range):
+        # the smoothed floor's spread below the plane, where no object can be.
+        cand = floor & (height > -cfg.support_distance_m)
+        if inside is not None:
+            cand &= inside
+        below = height[cand & (height < 0)]
+        thr = cfg.support_distance_m
+        if len(below) > 100:
+            # 3 sigma, never under 4 mm (quantisation and the plane's own error).
+            thr = float(np.clip(3.0 * np.sqrt(np.mean(below * below)), 0.004, thr))
+            floor = valid & (height < thr)
         background = floor | ~valid
         if inside is not None:
             background |= ~inside
@@ -152,21 +169,89 @@ class DepthSegmenter:
         seed_labels = remap[seed_labels]
         domain = ~floor if inside is None else ~floor & inside
         labels = grow_labels(seed_labels, domain, max_distance=cfg.grow_px / f)
+        labels = _label_unseeded(labels, foreground & measured, cfg.min_area_px * area_px)
 
-        stats = pair_statistics(labels, steps, points, normals, rgb_s, offset=2 * r + 2)
-        labels = merge_regions(labels, stats, cfg)
+        usable = valid & ~_near(edges, 1) & (labels > 0)
+        planes, rms = region_planes(labels, points, usable)
+        m = int(labels.max()) + 1
+        zc = np.bincount(labels[usable], weights=z[usable], minlength=m) / np.maximum(
+            np.bincount(labels[usable], minlength=m), 1)
+        flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
+        stats = pair_statistics(labels, steps, points, normals, rgb_s, offset=2 * r + 2,
+                                planes=planes, plane_tol=2.0 * cfg.depth_edge_m)
+        labels = merge_regions(labels, stats, cfg, planes=planes, flat=flat,
+                               chroma=_region_chroma(labels, rgb_s, usable))
         clear = boundary_scores(labels, z, cfg.depth_edge_m)
         self.debug = {'background': background, 'edges': edges, 'labels': labels,
-                      'height': height}
+                      'height': height, 'seeds': seed_labels, 'inside': inside}
 
         # Back to full resolution: nearest label, then the full-resolution floor removed.
         full = np.repeat(np.repeat(labels, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         rx, ry = rays(shape, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
+        # A pixel is floor when its raw depth and the smoothed depth around it (3x3 min
+        # at the processing resolution) both say so: raw noise alone would punch holes in
+        # thin parts.
+        low = cv2.erode(height, np.ones((3, 3), np.uint8)) < thr
+        low = np.repeat(np.repeat(low, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         with np.errstate(invalid='ignore'):
-            full[plane_height(plane, depth, rx, ry) < cfg.support_distance_m] = 0
+            full[(plane_height(plane, depth, rx, ry) < thr) & low] = 0
         return self._to_segmentation(full, clear, cfg)
 
     # -- steps ------------------------------------------------------------------------
+    def _cell_bin(self, cell: CellGeometry, z: np.ndarray, points: Planes, normals: Planes,
+                  valid: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Floor plane and footprint (or None) from the calibrated cell, refined on the data."""
+        cfg = self.config
+        b = cell.bin
+        prior = cell_floor_plane(cell.camera_to_base, np.asarray(b.center_xyz))
+        footprint = cell_footprint(points, normals, valid, cell.camera_to_base,
+                                   np.asarray(b.center_xyz), float(b.yaw_deg),
+                                   np.asarray(b.inner_size), margin=cfg.wall_margin_m)
+        # Only the floor inside the walls: the table around the bin lies just below it.
+        near = valid & footprint & (np.abs(plane_height(prior, z, ray_x, ray_y)) < 0.015)
+        near[1::2] = False
+        near[:, 1::2] = False
+        cloud = np.stack([p[near] for p in points], axis=1)
+        plane = refine_floor_plane(prior, cloud)
+        inside = footprint if cfg.wall_margin_m > 0 else None
+        return plane, inside
+
+    def _estimated_bin(self, z: np.ndarray, points: Planes, normals: Planes,
+                       valid: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray, r: int):
+        """Floor plane, height, floor mask and footprint estimated from the frame alone."""
+        cfg = self.config
+        # The bin is under the camera: its floor is the large plane of the central part of
+        # the image with nothing below it that does not reach the image border (the table
+        # outside the bin does). RANSAC keeps a wide inlier band against far-range noise.
+        step = max(1, 4 // cfg.downsample)
+        h, w = z.shape
+        win = (slice(int(0.2 * h), int(0.8 * h), step), slice(int(0.2 * w), int(0.8 * w), step))
+        band = np.zeros((h, w), bool)
+        bh, bw = max(1, h // 25), max(1, w // 25)
+        band[:bh] = band[-bh:] = True
+        band[:, :bw] = band[:, -bw:] = True
+        band &= valid
+        cloud = np.stack([p[win][valid[win]] for p in points], axis=1)
+        border = np.stack([p[band][::7] for p in points], axis=1)
+        plane = fit_support_plane(cloud, threshold=max(cfg.support_distance_m, 0.008),
+                                  border=border)
+        if plane is None:
+            return None
+        height = plane_height(plane, z, ray_x, ray_y)
+        floor = valid & (height < cfg.support_distance_m)
+        inside = None
+        if cfg.wall_margin_m > 0:
+            # The footprint is spanned by the floor and the foot of the walls (steep surfaces
+            # next to the floor), so that a floor hidden by objects along a wall still
+            # reaches that wall.
+            base = _inner_floor(floor & (height > -0.5 * cfg.support_distance_m))
+            up = sum(np.float32(c) * nc for c, nc in zip(plane[:3], normals))
+            walls = valid & (np.abs(up) < 0.3) & (height > 0.01) & (height < 0.12)
+            inside = bin_footprint(points, base | (walls & _near(base, 3 * r)), plane,
+                                   margin=cfg.wall_margin_m)
+        return plane, height, floor, inside
+
     def _edges(self, z: np.ndarray, points: Planes, normals: Planes, rgb: np.ndarray,
                foreground: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) bool depth steps (along the normal), and all edges (steps, creases, colour)."""
@@ -182,7 +267,6 @@ class DepthSegmenter:
             nb = [_shift(n, far + 1, axis) for n in normals]
             step = np.minimum(np.abs(dot(d, na)), np.abs(dot(d, nb))) > tol
             steps |= step | _shift(step, -1, axis)
-        steps &= foreground
         edges = steps.copy()
         # A crease is a normal change that does not grow with the spacing of the test:
         # sharp (faces meeting), unlike the smooth turn of a cylinder or sphere.
@@ -193,13 +277,22 @@ class DepthSegmenter:
             near = _angle_across(normals, axis, r)
             wide = _angle_across(normals, axis, 2 * r)
             crease = (near > thr) & ((wide < 1.5 * near) | (near > 2.5 * thr))
+            # Only the ridge of the angle profile: a crease band 2r wide would eat narrow
+            # parts.
+            crease &= (near >= _shift(near, -1, axis)) & (near >= _shift(near, 1, axis))
             edges |= crease & ~smeared
         if cfg.color_edge > 0:
             lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
             gx = cv2.Sobel(lab, cv2.CV_16S, 1, 0, ksize=3).astype(np.float32)
             gy = cv2.Sobel(lab, cv2.CV_16S, 0, 1, ksize=3).astype(np.float32)
-            grad2 = (gx * gx + gy * gy).sum(axis=2)
-            edges |= grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2
+            gx2 = (gx * gx).sum(axis=2)
+            gy2 = (gy * gy).sum(axis=2)
+            grad2 = gx2 + gy2
+            # Non-maximum suppression across the edge (Canny-like), for thin edges.
+            ridge = np.where(gx2 >= gy2,
+                             (grad2 >= _shift(grad2, -1, 1)) & (grad2 >= _shift(grad2, 1, 1)),
+                             (grad2 >= _shift(grad2, -1, 0)) & (grad2 >= _shift(grad2, 1, 0)))
+            edges |= ridge & (grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2)
         return steps, edges & foreground
 
     def _to_segmentation(self, labels: np.ndarray, clear: np.ndarray,
@@ -228,6 +321,40 @@ class DepthSegmenter:
         return Segmentation(masks, scores[order].astype(np.float32), boxes)
 
 
+def _region_chroma(labels: np.ndarray, rgb: np.ndarray, usable: np.ndarray) -> np.ndarray:
+    """(max_label + 1, 3) mean rgb chromaticity of each region's ``usable`` pixels."""
+    m = int(labels.max()) + 1
+    sel = usable & (labels > 0)
+    c = rgb[sel].astype(np.float32) + 1.0
+    c /= c.sum(axis=1, keepdims=True)
+    lab = labels[sel]
+    n = np.maximum(np.bincount(lab, minlength=m), 1)
+    return np.stack([np.bincount(lab, weights=c[:, i], minlength=m) / n for i in range(3)],
+                    axis=1)
+
+
+def _label_unseeded(labels: np.ndarray, foreground: np.ndarray, min_px: float) -> np.ndarray:
+    """
+    Give new labels to the foreground blobs no seed reached.
+
+    Narrow parts (rings, U-shapes, crank arms, small spheres) can be edges from side to
+    side, so that no edge-free seed survives inside them.
+    """
+    rest = (foreground & (labels == 0)).astype(np.uint8)
+    n, blobs = cv2.connectedComponents(rest, connectivity=4)
+    if n <= 1:
+        return labels
+    counts = np.bincount(blobs.ravel(), minlength=n)
+    keep = counts >= min_px
+    keep[0] = False
+    if not keep.any():
+        return labels
+    remap = np.zeros(n, np.int32)
+    remap[keep] = int(labels.max()) + np.arange(1, keep.sum() + 1, dtype=np.int32)
+    new = remap[blobs]
+    return np.where(new > 0, new, labels)
+
+
 def _angle_across(normals: Planes, axis: int, s: int) -> np.ndarray:
     """(H, W) angle (rad) between the normals ``s`` px before and after each pixel."""
     c = dot([_shift(n, -s, axis) for n in normals], [_shift(n, s, axis) for n in normals])
@@ -235,7 +362,8 @@ def _angle_across(normals: Planes, axis: int, s: int) -> np.ndarray:
 
 
 def _inner_floor(mask: np.ndarray) -> np.ndarray:
-    """Keep the large parts of ``mask`` that do not touch the image border.
+    """
+    Keep the large parts of ``mask`` that do not touch the image border.
 
     The bin floor stays, the table outside the walls (and its speckles) goes.
     """
