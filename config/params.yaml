@@ -6,7 +6,7 @@
       # Segmenter: weight-free depth, or learned Mask R-CNN. One of depth, maskrcnn.
       segmenter: "depth"
       depth:
-        # Points closer than this to the fitted bin floor are background (m). Range [0.0005, 0.1].
+        # Largest floor-test threshold: points closer than this to the fitted bin floor are background; the test adapts to the floor noise of each frame, down to 4 mm (m). Range [0.0005, 0.1].
         support_distance_m: 0.008
         # Depth jump between neighbouring pixels off the local surface (per metre of range) that separates two objects (m/m). Range [0.0005, 0.2].
         depth_edge_m: 0.004

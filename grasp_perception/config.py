@@ -32,7 +32,8 @@ class DepthSegmenterConfig:
     """Weight-free segmentation from depth (and colour)."""
 
     support_distance_m: float = param(
-        0.008, 'Points closer than this to the fitted bin floor are background (m).',
+        0.008, 'Largest floor-test threshold: points closer than this to the fitted bin floor '
+        'are background; the test adapts to the floor noise of each frame, down to 4 mm (m).',
         min=0.0005, max=0.1)
     depth_edge_m: float = param(
         0.004, 'Depth jump between neighbouring pixels off the local surface (per metre of '
