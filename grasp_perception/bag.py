@@ -1,4 +1,5 @@
-"""rosbag2 reading and writing of RGB-D frames with ``rosbags`` (no rclpy needed).
+"""
+rosbag2 reading and writing of RGB-D frames with ``rosbags`` (no rclpy needed).
 
 Writing: :func:`write_rgbd_bag` stores colour (``rgb8``), aligned depth (``16UC1``
 millimetres, 0 = invalid, REP-118) and ``camera_info`` with one shared header per
@@ -53,7 +54,8 @@ DEPTH_ENCODINGS = ('16UC1', 'mono16', '32FC1')
 
 @dataclass
 class BagFrame:
-    """One synchronised RGB-D frame of a bag.
+    """
+    One synchronised RGB-D frame of a bag.
 
     Attributes
     ----------
@@ -73,6 +75,7 @@ class BagFrame:
         Noise-free depth in metres, NaN where no surface.
     gt_normals : (H, W, 3) float32, optional
         Camera-frame unit surface normals pointing towards the camera, NaN where none.
+
     """
 
     stamp_ns: int
@@ -118,13 +121,20 @@ def stamp_to_ns(stamp: Any) -> int:
 
 def numpy_to_image(array: np.ndarray, encoding: str, *, stamp_ns: int = 0,
                    frame_id: str = DEFAULT_FRAME_ID) -> Any:
-    """Build a rosbags ``sensor_msgs/Image`` of ``array``, little-endian, rows unpadded.
+    """
+    Build a rosbags ``sensor_msgs/Image`` of ``array``, little-endian, rows unpadded.
 
     Parameters
     ----------
-    array : (H, W) or (H, W, C) array whose dtype and channels fit ``encoding``
+    array
+        (H, W) or (H, W, C) array whose dtype and channels fit ``encoding``
     encoding : str
         One of :data:`ENCODINGS` (e.g. ``rgb8``, ``16UC1``, ``32FC1``).
+    stamp_ns : int
+        Header stamp, nanoseconds.
+    frame_id : str
+        Header frame.
+
     """
     if encoding not in ENCODINGS:
         raise ValueError(f'unsupported image encoding {encoding!r}; known: {sorted(ENCODINGS)}')
@@ -144,7 +154,8 @@ def numpy_to_image(array: np.ndarray, encoding: str, *, stamp_ns: int = 0,
 
 
 def image_to_numpy(msg: Any) -> np.ndarray:
-    """Return the pixels of a rosbags ``sensor_msgs/Image`` as a native-endian array.
+    """
+    Return the pixels of a rosbags ``sensor_msgs/Image`` as a native-endian array.
 
     Honours ``step`` (row padding) and ``is_bigendian``. Returns (H, W) for one
     channel, (H, W, C) otherwise, channels in the message's order (no colour swap).
@@ -248,11 +259,13 @@ def write_rgbd_bag(path: str | Path, frames: Iterable[BagFrame], *,
                    depth_topic: str = DEFAULT_DEPTH_TOPIC,
                    info_topic: str = DEFAULT_INFO_TOPIC,
                    storage: str = 'mcap', overwrite: bool = False) -> Path:
-    """Write RGB-D frames (and their ground truth) to a rosbag2 directory.
+    """
+    Write RGB-D frames (and their ground truth) to a rosbag2 directory.
 
     Parameters
     ----------
-    path : directory of the new bag (must not exist unless ``overwrite``)
+    path
+        directory of the new bag (must not exist unless ``overwrite``)
     frames : iterable of BagFrame
         Written in order; each message's bag time is the frame's ``stamp_ns``.
         Colour is ``rgb8``, depth ``16UC1`` millimetres (0 invalid), camera_info
@@ -260,13 +273,17 @@ def write_rgbd_bag(path: str | Path, frames: Iterable[BagFrame], *,
         to ``/ground_truth/scene`` (std_msgs/String, JSON), ``/ground_truth/instances``
         (16UC1), ``/ground_truth/depth`` (32FC1) and ``/ground_truth/normals`` (32FC3),
         each only for frames that carry it.
-    storage : ``'mcap'`` or ``'sqlite3'``
+    color_topic, depth_topic, info_topic : str
+        Topics of the colour image, the aligned depth and the camera_info.
+    storage
+        ``'mcap'`` or ``'sqlite3'``
     overwrite : bool
         Replace an existing bag directory at ``path``.
 
     Returns
     -------
     Path of the bag directory.
+
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -548,11 +565,13 @@ class _Synchroniser:
 def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                      depth_topic: str | None = None, info_topic: str | None = None,
                      slop_s: float = 0.02, skip_invalid: bool = False) -> Iterator[BagFrame]:
-    """Iterate over the synchronised RGB-D frames of a rosbag2 (mcap or sqlite3).
+    """
+    Iterate over the synchronised RGB-D frames of a rosbag2 (mcap or sqlite3).
 
     Parameters
     ----------
-    path : bag directory (or a single ``.mcap`` / ``.db3`` file)
+    path
+        bag directory (or a single ``.mcap`` / ``.db3`` file)
     color_topic, depth_topic, info_topic : str, optional
         ``None`` finds them: the synthetic-bag defaults when present, else the only
         Image topic with a colour (depth) encoding, or the only CameraInfo topic;
@@ -573,6 +592,7 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
     ValueError
         Missing or corrupt bag, missing or ambiguous topics, unknown encodings,
         mismatched image sizes, degenerate camera_info (unless ``skip_invalid``).
+
     """
     if not np.isfinite(slop_s) or slop_s < 0:
         raise ValueError(f'slop_s must be >= 0, got {slop_s}')

@@ -1,4 +1,5 @@
-"""RealSense D435-like sensor models: depth noise, invalid pixels and colour noise.
+"""
+RealSense D435-like sensor models: depth noise, invalid pixels and colour noise.
 
 The depth model follows what an active-stereo camera aligned to colour shows:
 noise whose standard deviation grows with the square of the range (and with the
@@ -26,7 +27,8 @@ def smooth_noise(shape: tuple[int, int], rng: np.random.Generator, *, cell_px: f
 
 def depth_sigma(z: np.ndarray, cos_incidence: np.ndarray | None = None, *,
                 sigma_at_06: float = 0.0012) -> np.ndarray:
-    """Return the standard deviation (m) of the depth noise at range ``z`` (m).
+    """
+    Return the standard deviation (m) of the depth noise at range ``z`` (m).
 
     ``sigma_at_06 * (z / 0.6)**2``, up to 1.8x larger at grazing incidence
     (``cos_incidence`` = |normal . viewing ray|).
@@ -39,7 +41,8 @@ def depth_sigma(z: np.ndarray, cos_incidence: np.ndarray | None = None, *,
 
 def stereo_shadow(depth: np.ndarray, intrinsics: CameraIntrinsics, *,
                   baseline_m: float = 0.05, max_px: int = 32) -> np.ndarray:
-    """(H, W) bool: background pixels the second stereo camera (on the left) cannot see.
+    """
+    (H, W) bool: background pixels the second stereo camera (on the left) cannot see.
 
     A pixel is hidden when a pixel ``k`` columns to its right has a disparity at
     least ``k`` larger (it is nearer by enough to cover it in the other view); this
@@ -76,14 +79,19 @@ def add_depth_noise(depth_clean: np.ndarray, normals: np.ndarray,
                     intrinsics: CameraIntrinsics, *, rng: np.random.Generator | int | None,
                     albedo: np.ndarray | None = None, sigma_at_06: float = 0.0012,
                     holes: float = 1.0) -> np.ndarray:
-    """Return a noisy, partly invalid, 1 mm quantised copy of a clean depth image.
+    """
+    Return a noisy, partly invalid, 1 mm quantised copy of a clean depth image.
 
     Parameters
     ----------
-    depth_clean : (H, W) float32, metres, NaN where no surface
-    normals : (H, W, 3) float32, camera frame unit normals facing the camera
-    intrinsics : CameraIntrinsics
-    rng : seed or Generator
+    depth_clean
+        (H, W) float32, metres, NaN where no surface
+    normals
+        (H, W, 3) float32, camera frame unit normals facing the camera
+    intrinsics
+        CameraIntrinsics
+    rng
+        seed or Generator
     albedo : (H, W) float, optional
         Surface brightness in [0, 1]; dark surfaces lose more pixels.
     sigma_at_06 : float
@@ -94,6 +102,7 @@ def add_depth_noise(depth_clean: np.ndarray, normals: np.ndarray,
     Returns
     -------
     (H, W) float32 metres, NaN invalid, rounded to 1 mm.
+
     """
     rng = np.random.default_rng(rng)
     h, w = depth_clean.shape

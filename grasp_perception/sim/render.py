@@ -1,4 +1,5 @@
-"""Ray-cast rendering of a bin scene with open3d (headless): depth, ids, normals, colour.
+"""
+Ray-cast rendering of a bin scene with open3d (headless): depth, ids, normals, colour.
 
 The scene is a set of :class:`Surface` meshes in the base frame. One primary ray
 per pixel through :class:`open3d.t.geometry.RaycastingScene` gives the noise-free
@@ -31,7 +32,8 @@ MATERIALS = {
 
 @dataclass
 class Surface:
-    """One mesh of the scene, base frame.
+    """
+    One mesh of the scene, base frame.
 
     ``instance_id`` 0 marks the bin and the table; objects carry their id. Objects
     also keep their ``shape`` and ``pose`` (object -> base) for analytic normals.
@@ -76,7 +78,8 @@ def box_mesh(lo, hi) -> tuple[np.ndarray, np.ndarray]:
 
 def camera_rays(intrinsics: CameraIntrinsics, camera_to_base: RigidTransform,
                 pixels: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """(N, 6) float32 rays ``[origin, direction]`` in the base frame.
+    """
+    (N, 6) float32 rays ``[origin, direction]`` in the base frame.
 
     Directions have unit Z in the camera frame, so the hit distance is the depth.
     ``pixels`` ``(u, v)`` selects pixel centres; all pixels row-major by default.
@@ -128,19 +131,26 @@ def _decal_mask(surface: Surface, local: np.ndarray, local_n: np.ndarray) -> np.
 def render(surfaces: list[Surface], intrinsics: CameraIntrinsics,
            camera_to_base: RigidTransform, *, light_xyz: np.ndarray,
            rng: np.random.Generator, ambient: float = 0.35, shade: bool = True) -> Render:
-    """Ray-cast ``surfaces`` seen by the camera.
+    """
+    Ray-cast ``surfaces`` seen by the camera.
 
     Parameters
     ----------
-    surfaces : list of Surface, base frame
-    intrinsics : CameraIntrinsics
-    camera_to_base : RigidTransform of the camera optical frame
-    light_xyz : (3,) point light position, base frame (m)
-    rng : Generator, for the procedural texture
+    surfaces
+        list of Surface, base frame
+    intrinsics
+        CameraIntrinsics
+    camera_to_base
+        RigidTransform of the camera optical frame
+    light_xyz
+        (3,) point light position, base frame (m)
+    rng
+        Generator, for the procedural texture
     ambient : float
         Ambient light share; the point light adds ``1 - ambient`` at normal incidence.
     shade : bool
         Compute the colour image (``rgb_linear``, ``albedo_luma``) too.
+
     """
     h, w = intrinsics.shape
     scene, geom_ids = make_raycasting_scene([(s.vertices, s.triangles) for s in surfaces])

@@ -1,4 +1,5 @@
-"""Seeded synthetic RGB-D bin scenes with ground truth.
+"""
+Seeded synthetic RGB-D bin scenes with ground truth.
 
 :func:`generate_scene` builds a bin (floor, four walls with a rim, standing on a
 table), drops objects into it one after the other so that each rests on the floor
@@ -36,7 +37,8 @@ DEFAULT_CAMERA_HEIGHT = 0.8
 
 @dataclass(frozen=True)
 class BinSpec:
-    """The bin: inner size (x, y, wall height), walls, rim, floor; base frame pose.
+    """
+    The bin: inner size (x, y, wall height), walls, rim, floor; base frame pose.
 
     The rim is a lip on top of the walls, ``rim_width`` wide towards the outside.
     """
@@ -65,7 +67,8 @@ class BinSpec:
 
 @dataclass
 class SceneObject:
-    """Ground truth of one object of a scene.
+    """
+    Ground truth of one object of a scene.
 
     Attributes
     ----------
@@ -97,6 +100,7 @@ class SceneObject:
     color : list of float
         Linear RGB albedo in [0, 1].
     material : str
+
     """
 
     id: int  # noqa: A003 (the field name of the shared ground-truth API)
@@ -144,7 +148,8 @@ class SceneObject:
 
 @dataclass
 class Scene:
-    """One synthetic RGB-D frame with its ground truth.
+    """
+    One synthetic RGB-D frame with its ground truth.
 
     Attributes
     ----------
@@ -162,6 +167,7 @@ class Scene:
         The integer seed the scene was generated from, when it was given one.
     bin : BinSpec
     light_xyz : (3,) point light position, base frame (m)
+
     """
 
     rgb: np.ndarray
@@ -237,7 +243,8 @@ def default_camera(height: float = DEFAULT_CAMERA_HEIGHT, bin_spec: BinSpec | No
 
 def d435_intrinsics(width: int = 640, height: int = 480, *,
                     rng: np.random.Generator | None = None) -> CameraIntrinsics:
-    """Return RealSense D435 colour intrinsics at ``width`` x ``height`` (fx = fy ~ 615 at 640 px).
+    """
+    Return RealSense D435 colour intrinsics at ``width`` x ``height`` (fx = fy ~ 615 at 640 px).
 
     With ``rng`` the focal length and principal point vary a little, like units do.
     """
@@ -263,7 +270,8 @@ def _jittered_camera(height: float, bin_spec: BinSpec, rng: np.random.Generator
 # -- drop simulation on a heightmap ------------------------------------------------------
 
 class _Pile:
-    """Heightmap of the top surface of everything placed so far (bin frame, floor z = 0).
+    """
+    Heightmap of the top surface of everything placed so far (bin frame, floor z = 0).
 
     A vertical drop can never reach below the top surface, so the first contact of
     a falling object is ``max(top - bottom)`` over the cells under it; the top map is
@@ -324,7 +332,8 @@ class _Dropper:
 
     def heights(self, rotation: np.ndarray, xy: np.ndarray, gx: np.ndarray, gy: np.ndarray,
                 *, top: bool = False) -> np.ndarray:
-        """Bottom (or top) z, relative to the origin, of the rotated shape over cells.
+        """
+        Bottom (or top) z, relative to the origin, of the rotated shape over cells.
 
         NaN/inf where the vertical line through a cell misses the shape.
         """
@@ -342,7 +351,8 @@ class _Dropper:
 
     def drop(self, pile: _Pile, rotation: np.ndarray, xy: np.ndarray, *, step: int = 1
              ) -> _Drop | None:
-        """Lower the part (orientation ``rotation``, origin above ``xy``) onto the pile.
+        """
+        Lower the part (orientation ``rotation``, origin above ``xy``) onto the pile.
 
         ``step`` > 1 samples every ``step``-th cell (a cheap trial with a support
         dilated to match); the final placement uses ``step=1``.
@@ -404,7 +414,8 @@ class _Dropper:
 
     def place(self, pile: _Pile, rotation: np.ndarray, xy: np.ndarray, *, step: int = 2
               ) -> _Drop | None:
-        """Drop, then tip about the support edge until the centre of mass is supported.
+        """
+        Drop, then tip about the support edge until the centre of mass is supported.
 
         Each tip turns the part about its support edge by the angle at which the
         first cell beyond the edge (on the centre-of-mass side) meets the surface
@@ -443,7 +454,8 @@ class _Dropper:
 
 def _support_check(points: np.ndarray, cog_xy: np.ndarray, *, tolerance: float = GRID_M
                    ) -> tuple[bool, np.ndarray, np.ndarray]:
-    """Check that ``cog_xy`` is over the contact ``points``' convex hull (within a cell).
+    """
+    Check that ``cog_xy`` is over the contact ``points``' convex hull (within a cell).
 
     Returns ``(stable, direction from the support towards the centre of mass, pivot)``.
     """
@@ -592,7 +604,8 @@ def generate_scene(*, rng: np.random.Generator | int | None = None, difficulty: 
                    n_objects: int | None = None, camera_height: float | None = None,
                    camera_jitter: bool = True, noise: bool = True, width: int = 640,
                    height: int = 480) -> Scene:
-    """Generate one synthetic bin scene.
+    """
+    Generate one synthetic bin scene.
 
     Parameters
     ----------
@@ -612,6 +625,7 @@ def generate_scene(*, rng: np.random.Generator | int | None = None, difficulty: 
         depth quantised to 1 mm.
     width, height : int
         Image size; the intrinsics scale with it.
+
     """
     seed = int(rng) if isinstance(rng, (int, np.integer)) else None
     rng = np.random.default_rng(rng)

@@ -1,4 +1,5 @@
-"""Object shapes of the synthetic bins: meshes, inside tests and surface normals.
+"""
+Object shapes of the synthetic bins: meshes, inside tests and surface normals.
 
 Every shape lives in its own local frame (metres): flat parts and cylinders are
 extrusions of a 2-D profile along local +Z, centred on ``z = 0``; boxes and spheres
@@ -23,7 +24,8 @@ EDGE_SPACING_M = 0.002
 
 @dataclass
 class Shape:
-    """A rigid part in its local frame.
+    """
+    A rigid part in its local frame.
 
     Attributes
     ----------
@@ -38,6 +40,7 @@ class Shape:
         then the holes clockwise; empty for boxes and spheres.
     height : float
         Extrusion length along local Z (m), 0 for boxes and spheres.
+
     """
 
     name: str
@@ -85,7 +88,8 @@ class Shape:
         return inside
 
     def surface_normals(self, points: np.ndarray, facet_normals: np.ndarray) -> np.ndarray:
-        """(N, 3) unit outward normals at local surface ``points``.
+        """
+        (N, 3) unit outward normals at local surface ``points``.
 
         Curved surfaces (sphere, cylinder side) use the analytic normal; flat faces
         keep the mesh facet normal ``facet_normals`` (N, 3), local frame.
@@ -162,7 +166,8 @@ def distance_to_rings(points: np.ndarray, rings: list) -> np.ndarray:
 
 
 def triangulate_rings(rings: list) -> np.ndarray:
-    """(T, 3) counter-clockwise triangles over the concatenated ring points.
+    """
+    (T, 3) counter-clockwise triangles over the concatenated ring points.
 
     Delaunay of the boundary points alone keeps every short boundary edge (their
     diametral circles are empty for densely sampled boundaries without sharp spikes);
@@ -261,7 +266,8 @@ def _profile_rings(name: str, d: dict) -> list:
 
 
 def make_shape(name: str, dims: dict) -> Shape:
-    """Build a :class:`Shape` from its name and ``dims`` (metres).
+    """
+    Build a :class:`Shape` from its name and ``dims`` (metres).
 
     dims per shape: box/plate ``size`` [x, y, z]; cylinder ``radius``, ``height``;
     sphere ``radius``; lbracket ``leg_a``, ``leg_b``, ``arm_width``, ``thickness``;

@@ -1,4 +1,5 @@
-"""`grasp-perception synth`: write synthetic bin scenes, a COCO file and a rosbag2 to disk.
+"""
+`grasp-perception synth`: write synthetic bin scenes, a COCO file and a rosbag2 to disk.
 
 Layout of ``--out DIR`` (``NNNNNN`` = scene index)::
 
@@ -123,7 +124,8 @@ def _write_scene(out: Path, index: int, scene: Scene) -> dict:
 def synthesize(out: str | Path, *, scenes: int, seed: int = 0, difficulty: str = 'mixed',
                rate: float = 2.0, camera_height: float | None = None, noise: bool = True,
                bag: bool = True, progress: bool = False) -> dict:
-    """Generate ``scenes`` scenes into ``out`` (see the module docstring for the layout).
+    """
+    Generate ``scenes`` scenes into ``out`` (see the module docstring for the layout).
 
     Returns a summary: ``{'out', 'scenes', 'annotations', 'bag', 'params'}`` (paths
     as strings, ``None`` for what was not written).
