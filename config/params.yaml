@@ -47,6 +47,8 @@
         input: "rgb"
         # Torch device. One of auto, cpu, cuda.
         device: "auto"
+        # Half precision (fp16 autocast) on CUDA; ignored on the CPU.
+        half: true
         # Detections below this score are dropped. Range [0.0, 1.0].
         score_threshold: 0.5
         # IoU of box non-maximum suppression. Range [0.0, 1.0].

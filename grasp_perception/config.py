@@ -90,6 +90,7 @@ class MaskRCNNConfig:
         'rgb', 'Network input: colour, depth as 3 channels, or both.',
         choices=('rgb', 'depth', 'rgbd'))
     device: str = param('auto', 'Torch device.', choices=('auto', 'cpu', 'cuda'))
+    half: bool = param(True, 'Half precision (fp16 autocast) on CUDA; ignored on the CPU.')
     score_threshold: float = param(0.5, 'Detections below this score are dropped.',
                                    min=0.0, max=1.0)
     nms_threshold: float = param(0.5, 'IoU of box non-maximum suppression.', min=0.0, max=1.0)

@@ -1,0 +1,1 @@
+"""Training the class-agnostic Mask R-CNN on COCO-format instance datasets."""
