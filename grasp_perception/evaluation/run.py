@@ -1,0 +1,445 @@
+"""
+`grasp-perception eval`: score the pipeline on generated bin scenes with ground truth.
+
+N scenes of each set ("easy", "medium") are generated from seeds derived from
+``--seed``, the set and the scene index, so a run is reproducible and a set's
+scenes do not depend on which other sets run. Each scene goes through the
+pipeline once (timed), then through the two baselines with the same masks, so
+only the geometry differs: a least-squares plane normal instead of Theil-Sen,
+and the raw mask centroid instead of its skeleton projection.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+import sys
+from typing import Any
+
+import numpy as np
+
+from . import metrics
+from ..config import PipelineConfig
+from ..pipeline import GraspPipeline
+from ..segmentation.base import build_segmenter
+from ..types import PipelineResult, Segmentation
+
+SETS = ('easy', 'medium')
+# Fixed per name: the scenes of one set do not change when --sets changes.
+SET_INDEX = {'easy': 0, 'medium': 1}
+BASELINES = {'lstsq_normal': {'grasp.normal_method': 'lstsq'},
+             'raw_centroid': {'grasp.grasp_point': 'centroid'}}
+SEGMENTERS = ('depth', 'maskrcnn', 'gt')
+
+
+def scene_rng(seed: int, set_name: str, index: int) -> np.random.Generator:
+    """Return the generator of scene ``index`` of ``set_name`` for the run seed ``seed``."""
+    if set_name not in SET_INDEX:
+        raise ValueError(f'unknown scene set {set_name!r}; choose from {list(SET_INDEX)}')
+    if seed < 0 or index < 0:
+        raise ValueError(f'seed {seed} and index {index} must be >= 0')
+    return np.random.default_rng(np.random.SeedSequence([seed, SET_INDEX[set_name], index]))
+
+
+def gt_segmentation(truth: metrics.GroundTruth) -> Segmentation:
+    """Return the visible ground-truth masks as a Segmentation (scores 1)."""
+    _, masks = truth.visible_masks()
+    return Segmentation.from_masks(masks)
+
+
+def build_config(*, segmenter: str, params_file: str | None = None,
+                 weights: str | None = None) -> PipelineConfig:
+    """Pipeline config of a run: the params file (or defaults) plus the CLI choices."""
+    if segmenter not in SEGMENTERS:
+        raise ValueError(f'segmenter {segmenter!r} is not one of {list(SEGMENTERS)}')
+    config = PipelineConfig.from_yaml(params_file) if params_file else PipelineConfig()
+    updates: dict[str, Any] = {}
+    if segmenter in ('depth', 'maskrcnn'):
+        updates['segmentation.segmenter'] = segmenter
+    if weights:
+        if not Path(weights).is_file():
+            raise ValueError(f'weights file {weights} does not exist')
+        updates['segmentation.maskrcnn.weights'] = str(weights)
+    return config.replace(updates) if updates else config
+
+
+class _Collector:
+    """Frame scores, COCO records and timings of one set."""
+
+    def __init__(self) -> None:
+        self.frames: list[metrics.FrameScore] = []
+        self.baselines: dict[str, list[metrics.FrameScore]] = {b: [] for b in BASELINES}
+        self.images: list[dict] = []
+        self.annotations: list[dict] = []
+        self.detections: list[dict] = []
+        self.timing: list[dict[str, float]] = []
+
+    def summary(self, *, ap: bool = True) -> dict:
+        out = metrics.summarize(self.frames)
+        if ap:
+            out['segmentation'] = metrics.coco_ap(self.images, self.annotations,
+                                                  self.detections)
+            out['segmentation_all_gt'] = metrics.coco_ap(
+                self.images, self.annotations, self.detections, min_area_px=0)
+        out['baselines'] = {b: metrics.summarize(f) for b, f in self.baselines.items()}
+        out['timing_ms'] = _timing(self.timing)
+        return out
+
+    def extend(self, other: '_Collector') -> None:
+        self.frames += other.frames
+        for b in BASELINES:
+            self.baselines[b] += other.baselines[b]
+        self.images += other.images
+        self.annotations += other.annotations
+        self.detections += other.detections
+        self.timing += other.timing
+
+
+def _timing(rows: list[dict[str, float]]) -> dict:
+    if not rows:
+        return {'per_frame_median': None, 'per_frame_p90': None, 'stages': {}}
+    stages = sorted({k for r in rows for k in r})
+    total = [r['total'] for r in rows if 'total' in r]
+    return {'per_frame_median': float(np.median(total)) if total else None,
+            'per_frame_p90': float(np.percentile(total, 90)) if total else None,
+            'stages': {k: float(np.median([r[k] for r in rows if k in r])) for k in stages}}
+
+
+def evaluate(*, scenes: int, seed: int, segmenter: str = 'depth',
+             sets: tuple[str, ...] = SETS, config: PipelineConfig | None = None,
+             noise: bool = True, progress: bool = True,
+             failures_dir: str | Path | None = None,
+             cache_dir: str | Path | None = None) -> dict:
+    """
+    Run the pipeline and the baselines on generated scenes and score them.
+
+    Parameters
+    ----------
+    scenes : int
+        Scenes per set, >= 1.
+    seed : int
+        Run seed; scene ``i`` of a set uses :func:`scene_rng` ``(seed, set, i)``.
+    segmenter : str
+        'depth', 'maskrcnn' (the config's weights) or 'gt' (the visible
+        ground-truth masks, geometry alone).
+    sets : tuple of str
+        Scene sets, among 'easy' and 'medium'.
+    config : PipelineConfig, optional
+        Base config; each scene's camera and bin overrides are applied on top.
+    noise : bool
+        Whether the scenes carry the sensor noise model.
+    progress : bool
+        Show a tqdm progress bar on stderr.
+    failures_dir : path, optional
+        Write a picture and the numbers of every scene whose first pick fails.
+    cache_dir : path, optional
+        Keep generated scenes there (keyed by the generator's source code too),
+        so that runs with other pipeline parameters skip the rendering.
+
+    Returns
+    -------
+    dict: the figures documented in docs/evaluation.md.
+
+    """
+    from tqdm import tqdm
+
+    generate_scene = scene_generator()
+
+    if scenes < 1:
+        raise ValueError(f'scenes must be >= 1, got {scenes}')
+    if segmenter not in SEGMENTERS:
+        raise ValueError(f'segmenter {segmenter!r} is not one of {list(SEGMENTERS)}')
+    sets = tuple(sets)
+    if not sets or any(s not in SET_INDEX for s in sets):
+        raise ValueError(f'sets {list(sets)} must be among {list(SET_INDEX)}')
+    config = config or PipelineConfig()
+    seg_model = None if segmenter == 'gt' else build_segmenter(config.segmentation)
+    if failures_dir is not None:
+        failures_dir = Path(failures_dir)
+        failures_dir.mkdir(parents=True, exist_ok=True)
+    per_set = {s: _Collector() for s in sets}
+    per_scene = []
+    bar = tqdm(total=scenes * len(sets), desc='eval', unit='scene', disable=not progress,
+               file=sys.stderr)
+    for set_name in sets:
+        col = per_set[set_name]
+        for i in range(scenes):
+            scene = _load_scene(cache_dir, seed, set_name, i, noise)
+            if scene is None:
+                scene = generate_scene(rng=scene_rng(seed, set_name, i), difficulty=set_name,
+                                       noise=noise)
+                _save_scene(cache_dir, seed, set_name, i, noise, scene)
+            cfg = config.replace(scene.config_overrides())
+            truth = metrics.GroundTruth.from_scene(scene)
+            given = gt_segmentation(truth) if segmenter == 'gt' else None
+            pipe = GraspPipeline(cfg, segmenter=seg_model)
+            result = pipe.process(scene.rgb, scene.depth, scene.intrinsics,
+                                  camera_to_base=scene.camera_to_base, segmentation=given)
+            cup = cfg.suction.cup_radius_m
+            frame = metrics.score_frame(result, truth, cup_radius_m=cup)
+            col.frames.append(frame)
+            col.timing.append(dict(result.timing_ms))
+            image, anns, dets = metrics.coco_records(truth, result.segmentation,
+                                                     len(col.images) + 1)
+            col.images.append(image)
+            col.annotations += anns
+            col.detections += dets
+            base_frames = {}
+            for name, updates in BASELINES.items():
+                b_result = GraspPipeline(cfg.replace(updates)).process(
+                    scene.rgb, scene.depth, scene.intrinsics,
+                    camera_to_base=scene.camera_to_base, segmentation=result.segmentation)
+                base_frames[name] = metrics.score_frame(b_result, truth, cup_radius_m=cup)
+                col.baselines[name].append(base_frames[name])
+            record = _scene_record(set_name, i, scene, frame, base_frames, result)
+            per_scene.append(record)
+            if failures_dir is not None and not (frame.success and frame.pick_order_ok):
+                _dump_failure(failures_dir, record, scene, truth, result, frame)
+            bar.update(1)
+    bar.close()
+
+    # Pooled figures: ids of COCO images restart per set, so the records are renumbered.
+    pooled = _Collector()
+    for s in sets:
+        col = per_set[s]
+        offset = len(pooled.images)
+        pooled.images += [{**im, 'id': im['id'] + offset} for im in col.images]
+        pooled.annotations += [{**a, 'image_id': a['image_id'] + offset}
+                               for a in col.annotations]
+        pooled.detections += [{**d, 'image_id': d['image_id'] + offset}
+                              for d in col.detections]
+        pooled.frames += col.frames
+        pooled.timing += col.timing
+        for b in BASELINES:
+            pooled.baselines[b] += col.baselines[b]
+    set_summaries = {s: per_set[s].summary() for s in sets}
+    total = pooled.summary()
+
+    def grasp_keys(summary: dict, by_set: dict[str, dict]) -> dict:
+        return {'grasp_validity': summary['grasp_validity'],
+                'normal_error_deg': summary['normal_error_deg'],
+                'pick_order': summary['pick_order'],
+                'success': {s: by_set[s]['success'] if s in by_set else None for s in SETS},
+                'success_all': summary['success'],
+                'counts': summary['counts']}
+
+    out = {
+        'scenes': scenes, 'seed': seed, 'segmenter': segmenter, 'sets': list(sets),
+        'noise': noise,
+        'segmentation': {k: total['segmentation'][k] for k in ('AP', 'AP50', 'AP75')},
+        'segmentation_detail': {'ignore_below_px': metrics.AP_MIN_AREA_PX,
+                                **total['segmentation'],
+                                'all_gt': total['segmentation_all_gt']},
+        **grasp_keys(total, set_summaries),
+        'baselines': {b: grasp_keys(total['baselines'][b],
+                                    {s: set_summaries[s]['baselines'][b] for s in sets})
+                      for b in BASELINES},
+        'timing_ms': total['timing_ms'],
+        'per_set': set_summaries,
+        'definitions': {
+            'cup_radius_m': config.suction.cup_radius_m,
+            'pick_order_tolerance_m': metrics.PICK_ORDER_TOLERANCE_M,
+            'success_max_normal_error_deg': metrics.SUCCESS_MAX_NORMAL_ERROR_DEG,
+            'flat_tolerance_m': metrics.FLAT_TOLERANCE_M,
+            'ap_ignore_below_px': metrics.AP_MIN_AREA_PX},
+        'per_scene': per_scene,
+    }
+    return out
+
+
+def scene_generator():
+    """Return the sim package's ``generate_scene`` (from its scene module if not re-exported)."""
+    try:
+        from ..sim import generate_scene
+    except ImportError:
+        from ..sim.scene import generate_scene
+    return generate_scene
+
+
+def _cache_path(cache_dir, seed: int, set_name: str, index: int, noise: bool) -> Path | None:
+    if cache_dir is None:
+        return None
+    import hashlib
+    sim = Path(__file__).resolve().parents[1] / 'sim'
+    # The generator's source (not the writer, synth.py) decides what a seed renders.
+    sources = sorted(p for p in sim.glob('*.py') if p.name != 'synth.py')
+    digest = hashlib.sha1(b''.join(p.read_bytes() for p in sources))
+    name = f'{set_name}_s{seed}_i{index}_n{int(noise)}_{digest.hexdigest()[:10]}.pkl'
+    return Path(cache_dir) / name
+
+
+def _load_scene(cache_dir, seed: int, set_name: str, index: int, noise: bool):
+    path = _cache_path(cache_dir, seed, set_name, index, noise)
+    if path is None or not path.is_file():
+        return None
+    import pickle
+    with open(path, 'rb') as f:
+        return pickle.load(f)
+
+
+def _save_scene(cache_dir, seed: int, set_name: str, index: int, noise: bool, scene) -> None:
+    path = _cache_path(cache_dir, seed, set_name, index, noise)
+    if path is None:
+        return
+    import pickle
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix('.tmp')
+    with open(tmp, 'wb') as f:
+        pickle.dump(scene, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(path)
+
+
+def _scene_record(set_name: str, index: int, scene, frame: metrics.FrameScore,
+                  base_frames: dict[str, metrics.FrameScore], result: PipelineResult) -> dict:
+    first = frame.candidates[0] if frame.candidates else None
+    rec = {'set': set_name, 'index': index, 'objects': len(scene.objects),
+           'segments': len(result.segmentation), 'accepted': len(frame.candidates),
+           'valid': sum(c.valid for c in frame.candidates),
+           'success': frame.success, 'pick_order': frame.pick_order_ok,
+           'failure': frame.first_failure, 'total_ms': result.timing_ms.get('total')}
+    if first is not None:
+        rec['first'] = {'object': first.pixel_id, 'matched': first.matched_id,
+                        'clearance_mm': round(first.clearance_m * 1e3, 2),
+                        'normal_error_deg': _finite(first.normal_error_deg, 2),
+                        'flat_residual_mm': _finite(first.flat_residual_m * 1e3, 2),
+                        'pixel': [float(v) for v in result.accepted[0].pixel]}
+    rec['baselines'] = {b: {'success': f.success, 'failure': f.first_failure}
+                        for b, f in base_frames.items()}
+    return rec
+
+
+def _finite(x: float, digits: int) -> float | None:
+    return round(float(x), digits) if np.isfinite(x) else None
+
+
+def _dump_failure(folder: Path, record: dict, scene, truth: metrics.GroundTruth,
+                  result: PipelineResult, frame: metrics.FrameScore) -> None:
+    """Picture: rgb, ground-truth outlines (white), masks (colours), candidates, first pick."""
+    import cv2
+
+    img = np.ascontiguousarray(scene.rgb[:, :, ::-1]).copy()
+    ids = truth.instance_ids
+    edges = np.zeros(ids.shape, bool)
+    edges[:, 1:] |= ids[:, 1:] != ids[:, :-1]
+    edges[1:, :] |= ids[1:, :] != ids[:-1, :]
+    img[edges] = (255, 255, 255)
+    palette = np.random.default_rng(0).integers(60, 255, (max(len(result.segmentation), 1), 3))
+    for k, mask in enumerate(result.segmentation.masks):
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_CCOMP,
+                                       cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(img, contours, -1, [int(c) for c in palette[k]], 1)
+    for rank, (cand, s) in enumerate(zip(result.accepted, frame.candidates)):
+        u, v = (int(round(c)) for c in cand.pixel)
+        colour = (0, 255, 0) if s.valid else (0, 0, 255)
+        cv2.circle(img, (u, v), 7 if rank == 0 else 3, colour, 2 if rank == 0 else -1)
+        cv2.putText(img, str(rank), (u + 5, v - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1)
+    for cand in result.rejected:
+        if np.all(np.isfinite(cand.pixel)):
+            u, v = (int(round(c)) for c in cand.pixel)
+            cv2.drawMarker(img, (u, v), (0, 200, 255), cv2.MARKER_TILTED_CROSS, 8, 1)
+    text = f"{record['set']} {record['index']}: {record['failure'] or 'pick order'}"
+    cv2.putText(img, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1)
+    stem = folder / f"{record['set']}_{record['index']:03d}"
+    cv2.imwrite(str(stem) + '.png', img)
+    detail = dict(record)
+    detail['candidates'] = [
+        {'rank': r, 'pixel': [float(x) for x in c.pixel], 'score_z': float(c.score),
+         'instance': int(c.instance), 'object': s.pixel_id, 'matched': s.matched_id,
+         'valid': s.valid, 'clearance_mm': round(s.clearance_m * 1e3, 2),
+         'normal_error_deg': _finite(s.normal_error_deg, 2),
+         'flat_residual_mm': _finite(s.flat_residual_m * 1e3, 2)}
+        for r, (c, s) in enumerate(zip(result.accepted, frame.candidates))]
+    detail['rejected'] = [
+        {'instance': int(c.instance), 'reason': c.reason.value, 'detail': c.detail,
+         'matched': metrics.best_overlap_id(result.segmentation.masks[c.instance], ids),
+         'pixel': [float(x) for x in c.pixel]}
+        for c in result.rejected]
+    detail['objects_truth'] = [
+        {'id': o.object_id, 'occluded': o.occluded, 'top_z': round(o.top_z, 4),
+         'visible_px': int((truth.instance_ids == o.object_id).sum())}
+        for o in truth.objects.values()]
+    Path(str(stem) + '.json').write_text(json.dumps(detail, indent=1))
+
+
+def _fmt(x: Any, pct: bool = False) -> str:
+    if x is None:
+        return '   -  '
+    return f'{100 * x:5.1f}%' if pct else f'{x:6.2f}'
+
+
+def format_table(report: dict) -> str:
+    """Format an :func:`evaluate` report as a human-readable table."""
+    lines = []
+    seg = report['segmentation']
+    lines.append(f"segmenter {report['segmenter']}, {report['scenes']} scenes per set "
+                 f"{report['sets']}, seed {report['seed']}, noise {report['noise']}")
+    lines.append(f"segmentation  AP {_fmt(seg['AP'])}  AP50 {_fmt(seg['AP50'])}  "
+                 f"AP75 {_fmt(seg['AP75'])}")
+    head = (f"{'method':<14}{'validity':>9}{'n_err med':>10}{'n_err p90':>10}"
+            f"{'pick ord':>9}{'succ easy':>10}{'succ med':>9}")
+    lines.append(head)
+    rows = [('pipeline', report)] + list(report['baselines'].items())
+    for name, r in rows:
+        ne = r['normal_error_deg']
+        lines.append(f"{name:<14}{_fmt(r['grasp_validity'], True):>9}"
+                     f"{_fmt(ne['median']):>10}{_fmt(ne['p90']):>10}"
+                     f"{_fmt(r['pick_order'], True):>9}"
+                     f"{_fmt(r['success']['easy'], True):>10}"
+                     f"{_fmt(r['success']['medium'], True):>9}")
+    for s, r in report['per_set'].items():
+        ne = r['normal_error_deg']
+        lines.append(f"  {s:<8} AP50 {_fmt(r['segmentation']['AP50'])} validity "
+                     f"{_fmt(r['grasp_validity'], True)} normal {_fmt(ne['median'])}/"
+                     f"{_fmt(ne['p90'])} pick order {_fmt(r['pick_order'], True)} "
+                     f"success {_fmt(r['success'], True)}")
+    t = report['timing_ms']
+    stages = ', '.join(f'{k} {v:.1f}' for k, v in t['stages'].items())
+    lines.append(f"time per frame: median {_fmt(t['per_frame_median'])} ms, "
+                 f"p90 {_fmt(t['per_frame_p90'])} ms; stage medians (ms): {stages}")
+    c = report['counts']
+    lines.append(f"candidates: {c['accepted']} accepted, rejected {c['rejected']}, "
+                 f"invalid {c['invalid']}")
+    lines.append(f"first-pick failures: {c['first_pick_failures']}")
+    return '\n'.join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of the `eval` sub-command."""
+    parser.add_argument('--scenes', type=int, default=100, help='scenes per set (default 100)')
+    parser.add_argument('--seed', type=int, default=0, help='run seed (default 0)')
+    parser.add_argument('--json', metavar='OUT', default=None,
+                        help='write the figures to this JSON file')
+    parser.add_argument('--segmenter', choices=SEGMENTERS, default='depth',
+                        help='depth (default), maskrcnn, or gt: ground-truth masks')
+    parser.add_argument('--weights', metavar='FILE', default=None,
+                        help='Mask R-CNN weights (sets segmentation.maskrcnn.weights)')
+    parser.add_argument('--params-file', metavar='YAML', default=None,
+                        help='ROS 2 params file with the pipeline parameters')
+    parser.add_argument('--sets', default=','.join(SETS),
+                        help='comma-separated scene sets (default easy,medium)')
+    parser.add_argument('--no-noise', action='store_true',
+                        help='scenes without the sensor noise model')
+    parser.add_argument('--failures', metavar='DIR', default=None,
+                        help='write a picture and the numbers of each failed first pick')
+    parser.add_argument('--cache', metavar='DIR', default=None,
+                        help='keep generated scenes in DIR for later runs')
+    parser.add_argument('--no-progress', action='store_true', help='hide the progress bar')
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the evaluation, print the table and write the JSON."""
+    sets = tuple(s.strip() for s in args.sets.split(',') if s.strip())
+    config = build_config(segmenter=args.segmenter, params_file=args.params_file,
+                          weights=args.weights)
+    report = evaluate(scenes=args.scenes, seed=args.seed, segmenter=args.segmenter,
+                      sets=sets, config=config, noise=not args.no_noise,
+                      progress=not args.no_progress, failures_dir=args.failures,
+                      cache_dir=args.cache)
+    print(format_table(report))
+    if args.json:
+        path = Path(args.json)
+        if path.parent != Path(''):
+            path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1))
+        print(f'wrote {path}')
+    return 0

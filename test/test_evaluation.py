@@ -1,0 +1,284 @@
+"""The evaluation metrics on hand-made scenes with known answers, and a small eval run."""
+import argparse
+import json
+
+from grasp_perception.camera import CameraIntrinsics
+from grasp_perception.evaluation import metrics
+from grasp_perception.evaluation import run as eval_run
+from grasp_perception.types import GraspCandidate, PipelineResult, Segmentation
+import numpy as np
+import pytest
+
+# 200 x 200 image, f = 500 px; the objects' tops are at 0.5 m, so a 10 mm cup is 10 px.
+K = CameraIntrinsics(fx=500.0, fy=500.0, cx=99.5, cy=99.5, width=200, height=200)
+CUP = 0.01
+UP = np.array([0.0, 0.0, -1.0])  # outward normal of a surface facing the camera
+
+
+def scene(*, tops=(0.10, 0.05), occluded=(False, False), roof=False):
+    """
+    Two flat square tops at 0.5 m: object 1 rows/cols 40..99, object 2 rows 120..179.
+
+    ``roof`` bends object 1 into a ridge along column 70 (45 degree faces).
+    """
+    ids = np.zeros((200, 200), np.int32)
+    ids[40:100, 40:100] = 1
+    ids[120:180, 120:180] = 2
+    depth = np.full((200, 200), 0.8, np.float32)
+    normals = np.zeros((200, 200, 3), np.float32)
+    normals[...] = UP
+    depth[ids > 0] = 0.5
+    if roof:
+        cols = np.arange(200)
+        # Depth grows 1 mm per pixel-width (1 mm at 0.5 m) away from the ridge.
+        bump = np.abs(cols - 70) * 0.001
+        depth[40:100, 40:100] = 0.5 + bump[None, 40:100]
+    objects = {1: metrics.ObjectTruth(1, occluded[0], tops[0]),
+               2: metrics.ObjectTruth(2, occluded[1], tops[1])}
+    return metrics.GroundTruth(ids, normals, depth, K, objects)
+
+
+def rotated(normal, deg):
+    """Rotate ``normal`` by ``deg`` about the camera X axis."""
+    t = np.radians(deg)
+    rot = np.array([[1, 0, 0], [0, np.cos(t), -np.sin(t)], [0, np.sin(t), np.cos(t)]])
+    return rot @ normal
+
+
+def result_of(truth, picks):
+    """
+    Build a PipelineResult whose accepted candidates are ``(pixel, normal, object)``.
+
+    The candidates are ranked in the given order; each one's mask is the object's
+    true mask.
+    """
+    masks = np.stack([truth.instance_ids == obj for _, _, obj in picks]) if picks else \
+        np.zeros((0, 200, 200), bool)
+    seg = Segmentation.from_masks(masks)
+    accepted = [GraspCandidate(instance=i, pixel=np.asarray(p, float),
+                               normal_camera=np.asarray(n, float), score=-i)
+                for i, (p, n, _) in enumerate(picks)]
+    return PipelineResult(seg, accepted, [], {'total': 1.0})
+
+
+def test_candidate_on_centre_is_valid():
+    truth = scene()
+    s = metrics.score_candidate((69.5, 69.5), UP, truth.instance_ids == 1, truth,
+                                cup_radius_m=CUP)
+    assert s.valid and s.failure == ''
+    assert s.pixel_id == s.matched_id == 1
+    # Pixel (70, 70) is 30 px from the outside column 100: 30 px * 0.5 m / 500 px.
+    assert s.clearance_m == pytest.approx(0.030, abs=1e-6)
+    assert s.normal_error_deg == pytest.approx(0.0, abs=1e-6)
+    assert s.flat_residual_m < 1e-6
+
+
+@pytest.mark.parametrize('col, valid', [(50, True), (49, False), (41, False)])
+def test_validity_needs_one_cup_radius_to_the_boundary(col, valid):
+    truth = scene()
+    s = metrics.score_candidate((col, 70), UP, truth.instance_ids == 1, truth,
+                                cup_radius_m=0.0105)
+    # Column 39 is outside: column c is (c - 39) px, i.e. (c - 39) mm, from it.
+    assert s.clearance_m == pytest.approx((col - 39) * 0.001, abs=1e-6)
+    assert s.valid is valid
+    if not valid:
+        assert s.failure == 'near_boundary'
+
+
+def test_candidate_two_pixels_inside_is_not_valid():
+    truth = scene()
+    s = metrics.score_candidate((41, 70), UP, truth.instance_ids == 1, truth, cup_radius_m=CUP)
+    assert not s.valid and s.failure == 'near_boundary'
+    assert s.clearance_m == pytest.approx(0.002, abs=1e-6)
+
+
+def test_wrong_object_and_off_object():
+    truth = scene()
+    # Grasp pixel on object 1, but the mask it was computed for is object 2's.
+    s = metrics.score_candidate((70, 70), UP, truth.instance_ids == 2, truth, cup_radius_m=CUP)
+    assert (s.valid, s.failure, s.matched_id, s.pixel_id) == (False, 'wrong_object', 2, 1)
+    s = metrics.score_candidate((10, 10), UP, truth.instance_ids == 1, truth, cup_radius_m=CUP)
+    assert (s.valid, s.failure) == (False, 'off_objects')
+    s = metrics.score_candidate((500, 10), UP, truth.instance_ids == 1, truth,
+                                cup_radius_m=CUP)
+    assert (s.valid, s.failure) == (False, 'off_objects')
+    assert np.isnan(s.normal_error_deg)
+    # A merged mask is matched to the object it overlaps most.
+    merged = (truth.instance_ids == 1) | (truth.instance_ids == 2)
+    merged[120:130, 120:180] = False
+    assert metrics.best_overlap_id(merged, truth.instance_ids) == 1
+
+
+def test_normal_error_and_p90():
+    truth = scene()
+    s = metrics.score_candidate((70, 70), rotated(UP, 20), truth.instance_ids == 1, truth,
+                                cup_radius_m=CUP)
+    assert s.normal_error_deg == pytest.approx(20.0, abs=1e-6)
+    # A flipped normal is 180 degrees off, not 0.
+    s = metrics.score_candidate((70, 70), -UP, truth.instance_ids == 1, truth,
+                                cup_radius_m=CUP)
+    assert s.normal_error_deg == pytest.approx(180.0, abs=1e-6)
+    # Eight grasps 2 degrees off and two 20 degrees off: median 2, p90 20.
+    frames = []
+    for deg in [2] * 8 + [20] * 2:
+        r = result_of(truth, [((70, 70), rotated(UP, deg), 1)])
+        frames.append(metrics.score_frame(r, truth, cup_radius_m=CUP))
+    summary = metrics.summarize(frames)
+    assert summary['normal_error_deg']['median'] == pytest.approx(2.0, abs=1e-6)
+    assert summary['normal_error_deg']['p90'] == pytest.approx(20.0, abs=1e-6)
+    assert summary['grasp_validity'] == 1.0
+    # The 20 degree picks fail the success proxy (< 10 degrees needed).
+    assert summary['success'] == pytest.approx(0.8)
+    assert summary['counts']['first_pick_failures'] == {'normal_error': 2}
+
+
+@pytest.mark.parametrize('tops, occluded, pick, ok', [
+    ((0.100, 0.050), (False, False), 1, True),    # the highest
+    ((0.100, 0.050), (False, False), 2, False),   # 50 mm lower
+    ((0.100, 0.104), (False, False), 1, True),    # 4 mm below the highest: within 5 mm
+    ((0.100, 0.106), (False, False), 1, False),   # 6 mm below
+    ((0.100, 0.200), (False, True), 1, True),     # the higher one is occluded
+    ((0.100, 0.050), (True, False), 1, False),    # the pick itself is occluded
+])
+def test_pick_order(tops, occluded, pick, ok):
+    truth = scene(tops=tops, occluded=occluded)
+    assert metrics.pick_order_ok(truth, pick, cup_radius_m=CUP) is ok
+    centre = {1: (70, 70), 2: (150, 150)}[pick]
+    frame = metrics.score_frame(result_of(truth, [(centre, UP, pick)]), truth,
+                                cup_radius_m=CUP)
+    assert frame.pick_order_ok is ok
+
+
+def test_pick_order_ignores_objects_too_thin_for_the_cup():
+    base = scene(tops=(0.10, 0.20))
+    # Object 2 becomes a 12 px (12 mm) wide strip: no pixel is 10 mm inside it.
+    ids = base.instance_ids.copy()
+    ids[ids == 2] = 0
+    ids[120:180, 120:132] = 2
+    truth = metrics.GroundTruth(ids, base.normals, base.depth_clean, K, base.objects)
+    assert metrics.max_clearance_m(truth, 2) == pytest.approx(0.006, abs=1e-6)
+    assert metrics.max_clearance_m(truth, 1) == pytest.approx(0.030, abs=1e-6)
+    assert metrics.pick_order_ok(truth, 1, cup_radius_m=CUP)
+    # With a 5 mm cup the strip is graspable, and higher: picking object 1 is wrong.
+    assert not metrics.pick_order_ok(truth, 1, cup_radius_m=0.005)
+
+
+def test_success_proxy():
+    truth = scene()
+    ok = metrics.score_frame(result_of(truth, [((70, 70), UP, 1), ((41, 70), UP, 1)]),
+                             truth, cup_radius_m=CUP)
+    assert ok.success and ok.pick_order_ok
+    assert metrics.summarize([ok])['grasp_validity'] == 0.5
+    # Only the first-ranked candidate decides.
+    bad = metrics.score_frame(result_of(truth, [((41, 70), UP, 1), ((70, 70), UP, 1)]),
+                              truth, cup_radius_m=CUP)
+    assert not bad.success and bad.first_failure == 'near_boundary'
+    occl = scene(occluded=(True, False))
+    f = metrics.score_frame(result_of(occl, [((70, 70), UP, 1)]), occl, cup_radius_m=CUP)
+    assert not f.success and f.first_failure == 'occluded'
+    none = metrics.score_frame(result_of(truth, []), truth, cup_radius_m=CUP)
+    assert not none.success and not none.pick_order_ok and none.first_failure == 'no_candidate'
+
+
+def test_cup_on_a_ridge_is_not_flat():
+    truth = scene(roof=True)
+    # On the ridge the surface drops 45 degrees on both sides: far from a plane.
+    s = metrics.score_candidate((70, 70), UP, truth.instance_ids == 1, truth, cup_radius_m=CUP)
+    assert s.valid
+    assert s.flat_residual_m > 0.002
+    f = metrics.score_frame(result_of(truth, [((70, 70), UP, 1)]), truth, cup_radius_m=CUP)
+    assert not f.success and f.first_failure == 'not_flat'
+    # 20 px from the ridge, the cup sits on one flat face.
+    s = metrics.score_candidate((90, 70), UP, truth.instance_ids == 1, truth, cup_radius_m=CUP)
+    assert s.flat_residual_m < 1e-4
+
+
+def test_segmentation_ap_known_answers():
+    truth = scene()
+    ids, masks = truth.visible_masks()
+    assert ids == [1, 2]
+    exact = metrics.segmentation_ap([(truth, Segmentation.from_masks(masks))])
+    assert exact['AP'] == exact['AP50'] == exact['AP75'] == pytest.approx(1.0)
+    # One of two objects found: precision 1 up to recall 0.5, 101-point interpolation.
+    half = metrics.segmentation_ap([(truth, Segmentation.from_masks(masks[:1]))])
+    assert half['AP50'] == pytest.approx(51 / 101)
+    # A mask shifted by 12 of 60 px: IoU 48/72 = 0.67 counts at 0.5, not at 0.75.
+    shifted = np.roll(masks, 12, axis=2)
+    s = metrics.segmentation_ap([(truth, Segmentation.from_masks(shifted))])
+    assert s['AP50'] == pytest.approx(1.0) and s['AP75'] == pytest.approx(0.0)
+    # A 6 x 6 px sliver of ground truth is ignored unless min_area_px is 0.
+    tiny = scene()
+    tiny.instance_ids[5:11, 5:11] = 3
+    tiny.objects[3] = metrics.ObjectTruth(3, True, 0.0)
+    seg = Segmentation.from_masks(masks)
+    assert metrics.segmentation_ap([(tiny, seg)])['AP50'] == pytest.approx(1.0)
+    assert metrics.segmentation_ap([(tiny, seg)], min_area_px=0)['AP50'] == pytest.approx(
+        67 / 101)
+    assert metrics.segmentation_ap([(truth, Segmentation.empty((200, 200)))])['AP'] == 0.0
+
+
+def test_bad_inputs():
+    truth = scene()
+    with pytest.raises(ValueError, match='mask has shape'):
+        metrics.score_candidate((70, 70), UP, np.zeros((10, 10), bool), truth,
+                                cup_radius_m=CUP)
+    with pytest.raises(ValueError, match='cup_radius_m'):
+        metrics.score_candidate((70, 70), UP, truth.instance_ids == 1, truth, cup_radius_m=0)
+    with pytest.raises(ValueError, match='normals have shape'):
+        metrics.GroundTruth(truth.instance_ids, np.zeros((200, 200)), truth.depth_clean, K, {})
+    with pytest.raises(ValueError, match='unknown scene set'):
+        eval_run.scene_rng(0, 'hard', 0)
+    with pytest.raises(ValueError, match='segmenter'):
+        eval_run.build_config(segmenter='sam')
+
+
+def test_scene_seeds_are_per_set_and_index():
+    a = eval_run.scene_rng(3, 'easy', 1).integers(1 << 30)
+    assert a == eval_run.scene_rng(3, 'easy', 1).integers(1 << 30)
+    assert a != eval_run.scene_rng(3, 'medium', 1).integers(1 << 30)
+    assert a != eval_run.scene_rng(3, 'easy', 2).integers(1 << 30)
+    assert a != eval_run.scene_rng(4, 'easy', 1).integers(1 << 30)
+
+
+def test_eval_command_end_to_end(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    eval_run.add_arguments(parser)
+    out = tmp_path / 'eval.json'
+    args = parser.parse_args(['--scenes', '3', '--seed', '5', '--segmenter', 'gt',
+                              '--json', str(out), '--no-progress'])
+    assert eval_run.main(args) == 0
+    assert 'validity' in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report['scenes'] == 3 and report['seed'] == 5 and report['segmenter'] == 'gt'
+    # Ground-truth masks (all scores 1) against themselves.
+    for k in ('AP', 'AP50', 'AP75'):
+        assert report['segmentation'][k] == pytest.approx(1.0)
+    for r in [report, *report['baselines'].values()]:
+        assert set(r) >= {'grasp_validity', 'normal_error_deg', 'pick_order', 'success'}
+        assert 0.0 <= r['grasp_validity'] <= 1.0
+        assert 0.0 <= r['pick_order'] <= 1.0
+        assert set(r['success']) == {'easy', 'medium'}
+        assert all(0.0 <= v <= 1.0 for v in r['success'].values())
+        ne = r['normal_error_deg']
+        assert 0.0 <= ne['median'] <= ne['p90'] <= 180.0
+    assert set(report['baselines']) == {'lstsq_normal', 'raw_centroid'}
+    assert report['timing_ms']['per_frame_median'] > 0
+    assert {'segmentation', 'grasps'} <= set(report['timing_ms']['stages'])
+    assert set(report['per_set']) == {'easy', 'medium'}
+    assert len(report['per_scene']) == 6
+    # Every generated object with visible pixels is a ground-truth instance.
+    assert report['per_set']['easy']['segmentation']['gt_instances'] >= 3
+    # Same seed, same scenes: the run is reproducible.
+    out2 = tmp_path / 'again.json'
+    args = parser.parse_args(['--scenes', '3', '--seed', '5', '--segmenter', 'gt',
+                              '--sets', 'medium', '--json', str(out2), '--no-progress'])
+    assert eval_run.main(args) == 0
+    again = json.loads(out2.read_text())
+    assert again['per_set']['medium']['grasp_validity'] == \
+        report['per_set']['medium']['grasp_validity']
+
+    def strip(records):
+        return [{k: v for k, v in r.items() if k != 'total_ms'} for r in records]
+
+    assert strip(again['per_scene']) == strip(
+        [r for r in report['per_scene'] if r['set'] == 'medium'])
