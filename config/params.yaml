@@ -81,8 +81,8 @@
       normal_method: "theil_sen"
       # Voxel edge of the downsampling (m); 0 disables. Range [0.0, 0.05].
       voxel_size_m: 0.003
-      # Nearest points to the grasp point used for the plane fit. Range [3, 5000].
-      knn_k: 50
+      # Nearest voxels to the grasp point used for the plane fit. Range [3, 5000].
+      knn_k: 200
       # Random 3-point subsets whose planes are medianed. Range [10, 100000].
       theil_sen_subsets: 300
       # Objects with a smaller mask are rejected (pixels). Range [1, 1000000].
@@ -91,6 +91,8 @@
       min_valid_depth_fraction: 0.3
       # Grasp pixels closer than this to the mask boundary are rejected; 0 uses the suction cup radius. Range [0.0, 500.0].
       min_edge_distance_px: 0.0
+      # Extra clearance (pixels) beyond the cup radius kept from the mask edge, for masks that bleed by a pixel. Range [0.0, 50.0].
+      edge_margin_px: 1.5
       # Seed of the Theil-Sen subset sampling (reproducible output). Range [0, 2147483647].
       seed: 0
     suction:
@@ -100,8 +102,19 @@
       seal_tolerance_m: 0.004
       # Fraction of points within the cup that must be within tolerance. Range [0.0, 1.0].
       seal_min_fraction: 0.85
+      # Depth noise standard deviation at 1 m range, growing with range squared (D435: about 0.003 m); the seal tolerance is at least 2.5 times it (m). Range [0.0, 0.05].
+      depth_noise_at_1m_m: 0.0033
       # Largest angle between the approach axis and straight down in the base frame (deg). Range [0.0, 180.0].
       max_tilt_deg: 45.0
+    ranking:
+      # Rank by the object top (95th percentile height of its points, base frame) or by the grasp point height. One of object_top, grasp_point.
+      height: "object_top"
+      # Rank objects that something seems to lie over after the others.
+      demote_occluded: true
+      # Depth step just outside a mask that counts as an object lying over it (m). Range [0.001, 0.2].
+      occluder_step_m: 0.008
+      # Share of the ring around a mask that must be occluders. Range [0.0, 1.0].
+      occluder_fraction: 0.03
     frames:
       # Robot base frame (REP-105).
       base_frame: "base_link"

@@ -136,7 +136,7 @@ class GraspConfig:
                                choices=('theil_sen', 'lstsq'))
     voxel_size_m: float = param(0.003, 'Voxel edge of the downsampling (m); 0 disables.',
                                 min=0.0, max=0.05)
-    knn_k: int = param(50, 'Nearest points to the grasp point used for the plane fit.',
+    knn_k: int = param(200, 'Nearest voxels to the grasp point used for the plane fit.',
                        min=3, max=5000)
     theil_sen_subsets: int = param(300, 'Random 3-point subsets whose planes are medianed.',
                                    min=10, max=100000)
@@ -147,6 +147,9 @@ class GraspConfig:
     min_edge_distance_px: float = param(
         0.0, 'Grasp pixels closer than this to the mask boundary are rejected; 0 uses the '
         'suction cup radius.', min=0.0, max=500.0)
+    edge_margin_px: float = param(
+        1.5, 'Extra clearance (pixels) beyond the cup radius kept from the mask edge, for '
+        'masks that bleed by a pixel.', min=0.0, max=50.0)
     seed: int = param(0, 'Seed of the Theil-Sen subset sampling (reproducible output).',
                       min=0, max=2**31 - 1)
 
@@ -160,9 +163,27 @@ class SuctionConfig:
     seal_min_fraction: float = param(
         0.85, 'Fraction of points within the cup that must be within tolerance.',
         min=0.0, max=1.0)
+    depth_noise_at_1m_m: float = param(
+        0.0033, 'Depth noise standard deviation at 1 m range, growing with range squared '
+        '(D435: about 0.003 m); the seal tolerance is at least 2.5 times it (m).',
+        min=0.0, max=0.05)
     max_tilt_deg: float = param(
         45.0, 'Largest angle between the approach axis and straight down in the base '
         'frame (deg).', min=0.0, max=180.0)
+
+
+@dataclass(frozen=True)
+class RankingConfig:
+    height: str = param(
+        'object_top', 'Rank by the object top (95th percentile height of its points, base '
+        'frame) or by the grasp point height.', choices=('object_top', 'grasp_point'))
+    demote_occluded: bool = param(
+        True, 'Rank objects that something seems to lie over after the others.')
+    occluder_step_m: float = param(
+        0.008, 'Depth step just outside a mask that counts as an object lying over it (m).',
+        min=0.001, max=0.2)
+    occluder_fraction: float = param(
+        0.03, 'Share of the ring around a mask that must be occluders.', min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
@@ -223,6 +244,7 @@ class PipelineConfig:
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     suction: SuctionConfig = field(default_factory=SuctionConfig)
+    ranking: RankingConfig = field(default_factory=RankingConfig)
     frames: FramesConfig = field(default_factory=FramesConfig)
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
     bin: BinConfig = field(default_factory=BinConfig)  # noqa: A003

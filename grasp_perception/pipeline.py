@@ -9,14 +9,15 @@ the filters, and ranking by height in the base frame.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 import time
 
+import cv2
 import numpy as np
+from skimage.morphology import remove_small_holes
 
 from .camera import CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
-from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace
+from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
 from .grasping.grasp_point import edge_clearance, mask_centroid, skeleton_grasp_point
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
@@ -39,15 +40,6 @@ def check_rgb(rgb: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if rgb.shape[:2] != tuple(shape):
         raise ValueError(f'rgb has shape {rgb.shape[:2]}, depth {tuple(shape)}')
     return rgb
-
-
-@dataclass
-class _Object:
-    """Working state of one object while its grasp is computed."""
-
-    index: int
-    mask: np.ndarray
-    candidate: GraspCandidate
 
 
 class GraspPipeline:
@@ -119,7 +111,9 @@ class GraspPipeline:
         candidates = [self._grasp_for(i, mask, depth, intrinsics, cam_to_base, rng)
                       for i, mask in enumerate(segmentation.masks)]
         timing['grasps'] = (time.perf_counter() - t) * 1e3
-        accepted = sorted((c for c in candidates if c.accepted), key=lambda c: -c.score)
+        # Highest first (second paper); objects something lies on go last.
+        accepted = sorted((c for c in candidates if c.accepted),
+                          key=lambda c: (c.occluded, -c.score))
         rejected = [c for c in candidates if not c.accepted]
         timing['total'] = (time.perf_counter() - t0) * 1e3
         return PipelineResult(segmentation, accepted, rejected, timing)
@@ -130,28 +124,44 @@ class GraspPipeline:
                    rng: np.random.Generator) -> GraspCandidate:
         cfg = self.config
         g = cfg.grasp
-        area = int(mask.sum())
-        centroid = mask_centroid(mask)
-        cand = GraspCandidate(instance=index, pixel=centroid if centroid is not None
-                              else np.full(2, np.nan), mask_area_px=area)
+        cand = GraspCandidate(instance=index, pixel=np.full(2, np.nan))
 
         def reject(reason: RejectReason, detail: str) -> GraspCandidate:
             cand.reason, cand.detail = reason, detail
             return cand
 
+        # Work in the mask's bounding box (1 px border for the distance
+        # transforms): full-frame operations per object dominated the cost.
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        if w == 0 or h == 0:
+            return reject(RejectReason.SMALL_MASK, f'0 px < {g.min_mask_area_px}')
+        x0, y0 = max(x - 1, 0), max(y - 1, 0)
+        x1, y1 = min(x + w + 1, mask.shape[1]), min(y + h + 1, mask.shape[0])
+        offset = np.array([x0, y0], dtype=np.float64)
+        m = mask[y0:y1, x0:x1]
+        d = depth[y0:y1, x0:x1]
+        k = CameraIntrinsics(fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx - x0,
+                             cy=intrinsics.cy - y0, width=x1 - x0, height=y1 - y0)
+        area = int(np.count_nonzero(m))
+        cand.mask_area_px = area
+        centroid = mask_centroid(m)
+        cand.pixel = centroid + offset
         if area < g.min_mask_area_px:
             return reject(RejectReason.SMALL_MASK, f'{area} px < {g.min_mask_area_px}')
-        valid = mask & np.isfinite(depth)
-        n_valid = int(valid.sum())
+        valid = m & np.isfinite(d)
+        n_valid = int(np.count_nonzero(valid))
         if n_valid < max(3, g.min_valid_depth_fraction * area):
             return reject(RejectReason.LOW_VALID_DEPTH,
                           f'{n_valid} of {area} mask pixels have depth')
-        z_med = float(np.median(depth[valid]))
-        cup_px = cfg.suction.cup_radius_m * intrinsics.fx / z_med
-        min_clear = g.min_edge_distance_px or cup_px
+        z_med = float(np.median(d[valid]))
+        cup_px = cfg.suction.cup_radius_m * k.fx / z_med
+        min_clear = (g.min_edge_distance_px or cup_px) + g.edge_margin_px
+        # Pinhole dropouts inside the mask are not edges: fill holes smaller than
+        # the cup so the skeleton is not pushed towards the boundary.
+        region = remove_small_holes(valid, max_size=int(np.pi * cup_px ** 2)) & m
 
         # Grasp pixel and 2-D orientation.
-        holes = find_hole_pair(mask) if g.use_holes else None
+        holes = find_hole_pair(m) if g.use_holes else None
         axis_2d = None
         pixel = None
         if holes is not None:
@@ -162,49 +172,56 @@ class GraspPipeline:
             if g.grasp_point == 'centroid':
                 pixel = centroid
             else:
-                pixel = skeleton_grasp_point(mask, valid=valid, min_clearance_px=min_clear,
+                pixel = skeleton_grasp_point(m, valid=region, min_clearance_px=min_clear,
                                              centroid=centroid)
         if pixel is None:
             return reject(RejectReason.NO_GRASP_POINT, 'empty skeleton')
-        cand.pixel = np.asarray(pixel, dtype=np.float64)
+        pixel = np.asarray(pixel, dtype=np.float64)
+        cand.pixel = pixel + offset
         if axis_2d is None:
-            major = mask_major_axis(mask)
+            major = mask_major_axis(m)
             axis_2d = major[0] if major is not None else None
 
         # Only the object's points near the grasp pixel are back-projected: the
         # window grows until it holds twice K voxels, which saves most of the work
         # on large objects without changing which neighbours the fit sees.
-        points = self._object_points(valid, depth, intrinsics, cand.pixel, z_med)
+        points = self._object_points(valid, d, k, pixel, z_med)
         if len(points) < 3:
             return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
-        u, v = int(round(cand.pixel[0])), int(round(cand.pixel[1]))
-        query_z = depth[v, u] if valid[v, u] else z_med
-        query = intrinsics.backproject(cand.pixel[0], cand.pixel[1], query_z)
+        u, v = int(round(pixel[0])), int(round(pixel[1]))
+        query_z = d[v, u] if valid[v, u] else z_med
+        query = k.backproject(pixel[0], pixel[1], query_z)
         nearest = k_nearest(points, query, k=g.knn_k)
         try:
             plane = fit_plane(nearest, method=g.normal_method, n_subsets=g.theil_sen_subsets,
                               rng=rng)
         except ValueError as exc:
             return reject(RejectReason.DEGENERATE_FIT, str(exc))
-        ray = intrinsics.backproject(cand.pixel[0], cand.pixel[1], 1.0)
-        position = plane.intersect_ray(ray)
+        position = plane.intersect_ray(k.backproject(pixel[0], pixel[1], 1.0))
         if position is None or np.linalg.norm(position - query) > 0.05:
             position = query
         cand.position_camera = position
         cand.normal_camera = plane.normal
         axis_3d = None
         if axis_2d is not None:
-            axis_3d = image_axis_on_plane(cand.pixel, axis_2d, plane, intrinsics)
+            axis_3d = image_axis_on_plane(pixel, axis_2d, plane, k)
         cand.pose_camera = grasp_pose(position, plane.normal, axis_3d)
         cand.pose_base = cam_to_base @ cand.pose_camera
         p_base = cand.pose_base.translation
-        cand.score = float(p_base[2])
+        cand.score = self._score(p_base, valid, d, k, cam_to_base)
+        if cfg.ranking.demote_occluded:
+            cand.occluded = is_occluded(mask, depth, (x0, y0, x1, y1),
+                                        step_m=cfg.ranking.occluder_step_m,
+                                        min_fraction=cfg.ranking.occluder_fraction)
 
-        # Filters, cheapest first; each rejection says what it measured.
-        clearance = edge_clearance(mask, cand.pixel)
-        if clearance < min_clear:
+        # Filters, cheapest first; each rejection says what it measured. The edge
+        # check uses the cup's size at the grasp point's own depth.
+        min_clear_here = ((g.min_edge_distance_px or cfg.suction.cup_radius_m * k.fx
+                           / position[2]) + g.edge_margin_px)
+        clearance = edge_clearance(m, pixel)
+        if clearance < min_clear_here:
             return reject(RejectReason.NEAR_EDGE,
-                          f'{clearance:.1f} px from the mask edge (< {min_clear:.1f})')
+                          f'{clearance:.1f} px from the mask edge (< {min_clear_here:.1f})')
         detail = check_workspace(p_base, cfg.workspace)
         if detail:
             return reject(RejectReason.OUTSIDE_WORKSPACE, detail)
@@ -218,6 +235,18 @@ class GraspPipeline:
         if detail:
             return reject(RejectReason.SEAL, detail)
         return cand
+
+    def _score(self, p_base: np.ndarray, valid: np.ndarray, depth: np.ndarray,
+               intrinsics: CameraIntrinsics, cam_to_base: RigidTransform) -> float:
+        """Rank height (m, base frame): the grasp point's, or the object's top (robust)."""
+        if self.config.ranking.height == 'grasp_point':
+            return float(p_base[2])
+        vv, uu = np.nonzero(valid)
+        if len(uu) > 4000:  # a regular subsample gives the same percentile
+            keep = slice(None, None, len(uu) // 4000 + 1)
+            vv, uu = vv[keep], uu[keep]
+        z = cam_to_base.apply(intrinsics.backproject(uu, vv, depth[vv, uu]))[:, 2]
+        return float(np.percentile(z, 95))
 
     def _object_points(self, valid: np.ndarray, depth: np.ndarray,
                        intrinsics: CameraIntrinsics, pixel: np.ndarray,

@@ -113,11 +113,16 @@ class GraspCandidate:
     pose_base : RigidTransform
         The same pose in the base frame.
     score : float
-        Ranking score: the grasp point's height in the base frame (m).
+        Ranking height in the base frame (m): the object's top, or the grasp
+        point's height (``ranking.height``).
     reason : RejectReason or None
         None for an accepted candidate.
     detail : str
         Human-readable detail of the rejection (the measured value).
+    mask_area_px : int
+        Pixels of the object's mask.
+    occluded : bool
+        Something seems to lie over the object; such candidates rank last.
 
     """
 
@@ -131,6 +136,7 @@ class GraspCandidate:
     reason: RejectReason | None = None
     detail: str = ''
     mask_area_px: int = 0
+    occluded: bool = False
 
     @property
     def accepted(self) -> bool:

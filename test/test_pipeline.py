@@ -120,3 +120,29 @@ def test_invalid_inputs_raise_value_errors_naming_them():
     with pytest.raises(ValueError, match='masks'):
         pipe.process(rgb, depth, K, segmentation=Segmentation.from_masks(
             np.zeros((1, 10, 10), bool)))
+
+
+def test_occluded_object_is_ranked_after_a_lower_free_one():
+    # Box 1 is the highest object but a thin bar lies across its edge 3 cm above it.
+    rgb, depth, labels = box_scene([(-0.15, -0.03, -0.05, 0.05, 0.10),
+                                    (0.03, 0.13, -0.04, 0.04, 0.06),
+                                    (-0.045, -0.015, -0.08, 0.08, 0.13)])
+    masks = np.stack([labels == 1, labels == 2])
+    pipe = GraspPipeline(PipelineConfig())
+    result = pipe.process(rgb, depth, K, segmentation=Segmentation.from_masks(masks))
+    assert [c.instance for c in result.accepted] == [1, 0]
+    assert result.accepted[1].occluded and not result.accepted[0].occluded
+    plain = GraspPipeline(PipelineConfig().replace({'ranking.demote_occluded': False}))
+    result = plain.process(rgb, depth, K, segmentation=Segmentation.from_masks(masks))
+    assert [c.instance for c in result.accepted] == [0, 1]
+
+
+def test_rank_by_object_top_or_grasp_point():
+    # A box tilted 30 deg: its top corner is higher than its grasp point.
+    rgb, depth, labels = box_scene([(-0.10, 0.04, -0.05, 0.05, 0.03)], tilt_deg=30)
+    seg = Segmentation.from_label_image(labels)
+    top = GraspPipeline(PipelineConfig()).process(rgb, depth, K, segmentation=seg).best
+    point = GraspPipeline(PipelineConfig().replace({'ranking.height': 'grasp_point'})
+                          ).process(rgb, depth, K, segmentation=seg).best
+    assert point.score == pytest.approx(point.pose_base.translation[2])
+    assert top.score > point.score + 0.02

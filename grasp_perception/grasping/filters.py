@@ -6,6 +6,7 @@ the measured value when it fails; the pipeline attaches it to the candidate.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .surface_normal import PlaneFit
@@ -86,6 +87,9 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     z = position[2]
     if z <= 0:
         return f'grasp depth {z:.3f} m is not in front of the camera'
+    # Below the sensor's noise no step can be told apart: widen the tolerance to
+    # 2.5 sigma of the depth noise at this range (sigma grows with range squared).
+    tol = max(config.seal_tolerance_m, 2.5 * config.depth_noise_at_1m_m * z * z)
     r = config.cup_radius_m
     u, v = intrinsics.project(position[None])[0]
     # The footprint projects to at most r * f / z' pixels; widen for tilted planes.
@@ -108,12 +112,51 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     if n_inside < max(5, 0.3 * expected):
         return f'only {n_inside} valid depth points under the cup'
     d = d[inside]
-    frac = float(np.mean(np.abs(d) <= config.seal_tolerance_m))
+    frac = float(np.mean(np.abs(d) <= tol))
     if frac < config.seal_min_fraction:
         return (f'{frac * 100:.0f}% of the cup footprint on the plane '
                 f'(< {config.seal_min_fraction * 100:.0f}%)')
     # A robust maximum: single noisy pixels must not veto a grasp.
     above = float(np.percentile(d, 98))
-    if above > 2 * config.seal_tolerance_m:
+    if above > 2 * tol:
         return f'something {above * 1000:.1f} mm above the cup plane'
     return None
+
+
+def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, int], *,
+                step_m: float, min_fraction: float) -> bool:
+    """
+    Tell whether something lies over the object: nearer surfaces just outside its mask.
+
+    A 2-pixel ring around the mask is compared with the nearest mask depth within
+    2 pixels; ring pixels more than ``step_m`` nearer the camera are occluders.
+
+    Parameters
+    ----------
+    mask
+        (H, W) bool, the object's mask.
+    depth
+        (H, W) float32, metres, NaN = invalid.
+    box
+        ``(x0, y0, x1, y1)`` pixels enclosing the mask.
+    step_m
+        Depth step (m) that counts as lying over the object.
+    min_fraction
+        Share of the ring that must be occluders.
+
+    """
+    h, w = mask.shape
+    x0, y0 = max(box[0] - 3, 0), max(box[1] - 3, 0)
+    x1, y1 = min(box[2] + 3, w), min(box[3] + 3, h)
+    m = mask[y0:y1, x0:x1]
+    d = depth[y0:y1, x0:x1]
+    kernel = np.ones((5, 5), np.uint8)
+    ring = (cv2.dilate(m.view(np.uint8), kernel) > 0) & ~m
+    n_ring = int(np.count_nonzero(ring))
+    if n_ring == 0:
+        return False
+    inside = np.where(m & np.isfinite(d), d, np.inf).astype(np.float32)
+    nearest_inside = cv2.erode(inside, kernel)  # min filter: nearest object depth
+    with np.errstate(invalid='ignore'):
+        over = ring & (d < nearest_inside - step_m)
+    return np.count_nonzero(over) > min_fraction * n_ring

@@ -77,7 +77,8 @@ def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     crop = np.pad(region[y0:y1, x0:x1], 1)
     skel = skeletonize(crop)
-    clearance = cv2.distanceTransform(crop.astype(np.uint8), cv2.DIST_L2, 5)
+    clearance = cv2.distanceTransform(crop.astype(np.uint8), cv2.DIST_L2,
+                                      cv2.DIST_MASK_PRECISE)
     sv, su = np.nonzero(skel)
     if len(su) == 0:
         sv, su = np.nonzero(crop)
@@ -103,5 +104,5 @@ def edge_clearance(mask: np.ndarray, pixel: np.ndarray) -> float:
     ys, xs = np.nonzero(mask)
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     crop = np.pad(mask[y0:y1, x0:x1], 1).astype(np.uint8)
-    dist = cv2.distanceTransform(crop, cv2.DIST_L2, 5)
+    dist = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return float(dist[v - y0 + 1, u - x0 + 1])
