@@ -84,7 +84,8 @@ class SceneObject:
     visible_fraction : float
         Visible pixels / pixels the object would cover with no other object present.
     occluded : bool
-        Another object hides part of it from the camera (lies above part of it).
+        Another object lies over at least 1% of it (hides it with a surface above
+        the object's own).
     top_z : float
         Highest base-frame z of its visible surface (m); NaN when not visible.
     n_holes : int
@@ -94,7 +95,7 @@ class SceneObject:
     pixel_count : int
         Visible pixels.
     occluders : list of int
-        Ids of the objects hiding part of it.
+        Ids of the objects lying over it.
     supports : list of int
         Ids of the objects it rests on; 0 is the bin floor.
     color : list of float
@@ -753,20 +754,29 @@ def _visibility(objects: list, droppers: list, out, intrinsics: CameraIntrinsics
         # Pixels showing the object are hit when it is alone too; cast only the rest,
         # against the object alone in its local frame (rigid: same distances).
         alone = ids[v0:v1, u0:u1] == obj.id
+        # Height of the object's own surface at each pixel it would cover alone.
+        own_z = np.full(alone.shape, np.nan)
         vv, uu = np.nonzero(~alone)
         if len(vv):
             rays = camera_rays(intrinsics, camera_to_base, (uu + u0, vv + v0)).astype(np.float64)
             local = obj.pose.inverse()
             rays_local = np.concatenate([local.apply(rays[:, :3]),
                                          local.apply_vector(rays[:, 3:])], axis=1)
-            alone[vv, uu] = np.isfinite(cast(dropper.scene, rays_local)['t_hit'])
+            t_hit = cast(dropper.scene, rays_local)['t_hit']
+            hit = np.isfinite(t_hit)
+            alone[vv, uu] = hit
+            own_z[vv[hit], uu[hit]] = rays[hit, 2] + t_hit[hit] * rays[hit, 5]
         n_alone = int(alone.sum())
         obj.visible_fraction = float(min(1.0, obj.pixel_count / n_alone)) if n_alone else 0.0
-        hidden_by = ids[v0:v1, u0:u1][alone]
-        others, n = np.unique(hidden_by[(hidden_by > 0) & (hidden_by != obj.id)],
-                              return_counts=True)
-        # A few pixels of overlap at silhouettes are sampling noise, not occlusion.
-        keep = n >= max(4, 0.003 * n_alone)
+        # An occluder lies over the object: its surface is above the object's own at
+        # the hidden pixels. A lower neighbour that only hides a side in perspective,
+        # and a few pixels of overlap at silhouettes, do not make it occluded.
+        seen_z = out.points[v0:v1, u0:u1, 2]
+        hidden = alone & (ids[v0:v1, u0:u1] > 0) & (ids[v0:v1, u0:u1] != obj.id)
+        with np.errstate(invalid='ignore'):
+            hidden &= seen_z > own_z + 0.002
+        others, n = np.unique(ids[v0:v1, u0:u1][hidden], return_counts=True)
+        keep = n >= max(4, 0.01 * n_alone)
         obj.occluders = [int(i) for i in others[keep]]
         obj.occluded = bool(obj.occluders)
 
