@@ -228,6 +228,14 @@ class RigidTransform:
         object.__setattr__(self, 'translation', t)
 
     @classmethod
+    def _unchecked(cls, rotation: np.ndarray, translation: np.ndarray) -> 'RigidTransform':
+        # Products and inverses of valid transforms need no re-validation (hot path).
+        t = object.__new__(cls)
+        object.__setattr__(t, 'rotation', rotation)
+        object.__setattr__(t, 'translation', translation)
+        return t
+
+    @classmethod
     def identity(cls) -> 'RigidTransform':
         return cls(np.eye(3), np.zeros(3))
 
@@ -256,11 +264,11 @@ class RigidTransform:
         return matrix_to_quaternion(self.rotation)
 
     def inverse(self) -> 'RigidTransform':
-        return RigidTransform(self.rotation.T, -self.rotation.T @ self.translation)
+        return RigidTransform._unchecked(self.rotation.T, -self.rotation.T @ self.translation)
 
     def __matmul__(self, other: 'RigidTransform') -> 'RigidTransform':
-        return RigidTransform(self.rotation @ other.rotation,
-                              self.rotation @ other.translation + self.translation)
+        return RigidTransform._unchecked(self.rotation @ other.rotation,
+                                         self.rotation @ other.translation + self.translation)
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Transform (..., 3) points."""

@@ -153,7 +153,9 @@ class GraspPipeline:
         if n_valid < max(3, g.min_valid_depth_fraction * area):
             return reject(RejectReason.LOW_VALID_DEPTH,
                           f'{n_valid} of {area} mask pixels have depth')
-        z_med = float(np.median(d[valid]))
+        z_valid = d[valid]
+        # The median range of a large object needs no more than ~2000 samples.
+        z_med = float(np.median(z_valid[::max(1, len(z_valid) // 2000)]))
         cup_px = cfg.suction.cup_radius_m * k.fx / z_med
         min_clear = (g.min_edge_distance_px or cup_px) + g.edge_margin_px
         # Pinhole dropouts inside the mask are not edges: fill holes smaller than
@@ -182,14 +184,23 @@ class GraspPipeline:
             major = mask_major_axis(m)
             axis_2d = major[0] if major is not None else None
 
+        # The cup must fit on the mask at the grasp point's own depth; checked before
+        # the plane fit because it is the most common rejection and cheap.
+        u, v = int(round(pixel[0])), int(round(pixel[1]))
+        query_z = float(d[v, u]) if valid[v, u] else z_med
+        min_clear_here = ((g.min_edge_distance_px or cfg.suction.cup_radius_m * k.fx / query_z)
+                          + g.edge_margin_px)
+        clearance = edge_clearance(m, pixel)
+        if clearance < min_clear_here:
+            return reject(RejectReason.NEAR_EDGE,
+                          f'{clearance:.1f} px from the mask edge (< {min_clear_here:.1f})')
+
         # Only the object's points near the grasp pixel are back-projected: the
         # window grows until it holds twice K voxels, which saves most of the work
         # on large objects without changing which neighbours the fit sees.
         points = self._object_points(valid, d, k, pixel, z_med)
         if len(points) < 3:
             return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
-        u, v = int(round(pixel[0])), int(round(pixel[1]))
-        query_z = d[v, u] if valid[v, u] else z_med
         query = k.backproject(pixel[0], pixel[1], query_z)
         nearest = k_nearest(points, query, k=g.knn_k)
         try:
@@ -214,14 +225,7 @@ class GraspPipeline:
                                         step_m=cfg.ranking.occluder_step_m,
                                         min_fraction=cfg.ranking.occluder_fraction)
 
-        # Filters, cheapest first; each rejection says what it measured. The edge
-        # check uses the cup's size at the grasp point's own depth.
-        min_clear_here = ((g.min_edge_distance_px or cfg.suction.cup_radius_m * k.fx
-                           / position[2]) + g.edge_margin_px)
-        clearance = edge_clearance(m, pixel)
-        if clearance < min_clear_here:
-            return reject(RejectReason.NEAR_EDGE,
-                          f'{clearance:.1f} px from the mask edge (< {min_clear_here:.1f})')
+        # The other filters, cheapest first; each rejection says what it measured.
         detail = check_workspace(p_base, cfg.workspace)
         if detail:
             return reject(RejectReason.OUTSIDE_WORKSPACE, detail)

@@ -140,7 +140,7 @@ def lstsq_plane(points: np.ndarray, *, viewpoint: np.ndarray | None = None) -> P
     return PlaneFit(normal, centre, mad)
 
 
-def _spatial_median(x: np.ndarray, *, iterations: int = 30, tol: float = 1e-6) -> np.ndarray:
+def _spatial_median(x: np.ndarray, *, iterations: int = 30, tol: float = 1e-5) -> np.ndarray:
     """Weiszfeld's geometric median of (M, D) samples."""
     y = np.median(x, axis=0)
     for _ in range(iterations):
