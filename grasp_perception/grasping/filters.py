@@ -157,6 +157,7 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
         return False
     inside = np.where(m & np.isfinite(d), d, np.inf).astype(np.float32)
     nearest_inside = cv2.erode(inside, kernel)  # min filter: nearest object depth
+    # Ring pixels next to mask pixels without depth have nothing to compare with.
     with np.errstate(invalid='ignore'):
-        over = ring & (d < nearest_inside - step_m)
+        over = ring & np.isfinite(nearest_inside) & (d < nearest_inside - step_m)
     return np.count_nonzero(over) > min_fraction * n_ring
