@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from .surface_normal import PlaneFit
-from ..camera import CameraIntrinsics, RigidTransform
+from ..camera import CameraIntrinsics
 from ..config import BinConfig, SuctionConfig, WorkspaceConfig
 
 
@@ -36,19 +36,14 @@ def check_tilt(approach_base: np.ndarray, *, max_tilt_deg: float) -> str | None:
     return None if tilt <= max_tilt_deg else f'tilt {tilt:.1f} deg > {max_tilt_deg:.1f}'
 
 
-def bin_frame(config: BinConfig) -> RigidTransform:
-    """Bin frame -> base: origin at the floor centre, +X along the bin's length."""
-    yaw = np.radians(config.yaw_deg)
-    c, s = np.cos(yaw), np.sin(yaw)
-    return RigidTransform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]),
-                          np.asarray(config.center_xyz, dtype=np.float64))
-
-
 def check_bin(position_base: np.ndarray, config: BinConfig) -> str | None:
     """Reject grasps on the bin: on or near a wall or the rim, outside it, or on the floor."""
     if not config.enabled:
         return None
-    p = bin_frame(config).inverse().apply(np.asarray(position_base, dtype=np.float64))
+    yaw = np.radians(config.yaw_deg)
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = np.asarray(position_base, dtype=np.float64) - np.asarray(config.center_xyz)
+    p = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])  # into the bin frame
     half = 0.5 * np.asarray(config.inner_size[:2])
     margin = half - np.abs(p[:2])
     if np.min(margin) < config.wall_margin_m:

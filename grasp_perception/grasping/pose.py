@@ -67,4 +67,6 @@ def image_axis_on_plane(pixel: np.ndarray, axis_2d: np.ndarray, plane: PlaneFit,
 def grasp_pose(position: np.ndarray, normal: np.ndarray,
                major_axis: np.ndarray | None = None) -> RigidTransform:
     """Grasp frame -> camera transform at ``position`` (metres) with the convention above."""
-    return RigidTransform(grasp_rotation(normal, major_axis), np.asarray(position, float))
+    # grasp_rotation() is orthonormal by construction: no re-validation needed.
+    return RigidTransform._unchecked(grasp_rotation(normal, major_axis),
+                                     np.asarray(position, dtype=np.float64))

@@ -50,8 +50,10 @@ def voxel_downsample(points: np.ndarray, *, voxel_size: float) -> np.ndarray:
     dims = keys.max(axis=0) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    inverse = inverse.ravel()
+    # bincount sums per voxel an order of magnitude faster than np.add.at.
+    sums = np.stack([np.bincount(inverse, weights=points[:, i], minlength=len(counts))
+                     for i in range(3)], axis=1)
     return sums / counts[:, None]
 
 
