@@ -83,6 +83,10 @@
       voxel_size_m: 0.003
       # Nearest voxels to the grasp point used for the plane fit. Range [3, 5000].
       knn_k: 200
+      # Nearest voxels of the first, local plane fit; of the K nearest, those on that plane (see surface_tolerance_sigmas) make the final fit. Range [3, 5000].
+      knn_k_local: 50
+      # Depth-noise sigmas (suction.depth_noise_at_1m_m at the grasp range) within which a neighbour lies on the local plane; at least 2 mm. Range [0.5, 100.0].
+      surface_tolerance_sigmas: 5.0
       # Random 3-point subsets whose planes are medianed. Range [10, 100000].
       theil_sen_subsets: 300
       # Objects with a smaller mask are rejected (pixels). Range [1, 1000000].

@@ -138,6 +138,12 @@ class GraspConfig:
                                 min=0.0, max=0.05)
     knn_k: int = param(200, 'Nearest voxels to the grasp point used for the plane fit.',
                        min=3, max=5000)
+    knn_k_local: int = param(
+        50, 'Nearest voxels of the first, local plane fit; of the K nearest, those on that '
+        'plane (see surface_tolerance_sigmas) make the final fit.', min=3, max=5000)
+    surface_tolerance_sigmas: float = param(
+        5.0, 'Depth-noise sigmas (suction.depth_noise_at_1m_m at the grasp range) within '
+        'which a neighbour lies on the local plane; at least 2 mm.', min=0.5, max=100.0)
     theil_sen_subsets: int = param(300, 'Random 3-point subsets whose planes are medianed.',
                                    min=10, max=100000)
     min_mask_area_px: int = param(200, 'Objects with a smaller mask are rejected (pixels).',

@@ -202,10 +202,19 @@ class GraspPipeline:
         if len(points) < 3:
             return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
         query = k.backproject(pixel[0], pixel[1], query_z)
-        nearest = k_nearest(points, query, k=g.knn_k)
+        nearest = k_nearest(points, query, k=g.knn_k)  # nearest first
         try:
-            plane = fit_plane(nearest, method=g.normal_method, n_subsets=g.theil_sen_subsets,
-                              rng=rng)
+            # A first fit on the closest points finds the local surface; the K
+            # neighbours that lie on it (not over a crease onto another face) then
+            # give the final, less noisy fit.
+            plane = fit_plane(nearest[:g.knn_k_local], method=g.normal_method,
+                              n_subsets=g.theil_sen_subsets, rng=rng)
+            tol = max(0.002, g.surface_tolerance_sigmas * cfg.suction.depth_noise_at_1m_m
+                      * query_z ** 2)
+            on_surface = nearest[np.abs(plane.signed_distance(nearest)) <= tol]
+            if len(on_surface) > g.knn_k_local:
+                plane = fit_plane(on_surface, method=g.normal_method,
+                                  n_subsets=g.theil_sen_subsets, rng=rng)
         except ValueError as exc:
             return reject(RejectReason.DEGENERATE_FIT, str(exc))
         position = plane.intersect_ray(k.backproject(pixel[0], pixel[1], 1.0))
