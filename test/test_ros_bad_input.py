@@ -11,7 +11,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from grasp_perception.ros import conversions as conv
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
-from grasp_perception.ros.testing import wait_until
+from grasp_perception.ros.testing import node_diagnostics, wait_until
 from grasp_perception.sim.scene import generate_scene
 import numpy as np
 import pytest
@@ -53,15 +53,6 @@ def rig(tmp_path_factory):
     finally:
         node.stop()
         client.close()
-
-
-def diagnostics(client):
-    """Key/values of the node's newest /diagnostics status, or {}."""
-    for _, msg in reversed(client.received['/diagnostics']):
-        for status in msg.status:
-            if status.name.startswith('grasp_perception_node'):
-                return {kv.key: kv.value for kv in status.values}
-    return {}
 
 
 def header(stamp_s):
@@ -120,9 +111,9 @@ def resend_until(rig, make, condition, what, timeout=30.0):
 
 def expect_error(rig, make, text):
     client, _, _ = rig
-    before = int(diagnostics(client).get('bad_frames', 0))
-    resend_until(rig, make, lambda s: text in diagnostics(client).get('last_error', '')
-                 and int(diagnostics(client).get('bad_frames', 0)) > before,
+    before = int(node_diagnostics(client).get('bad_frames', 0))
+    resend_until(rig, make, lambda s: text in node_diagnostics(client).get('last_error', '')
+                 and int(node_diagnostics(client).get('bad_frames', 0)) > before,
                  what=f'/diagnostics to report {text!r}')
 
 
@@ -199,7 +190,7 @@ def test_bad_frames_are_diagnosed_and_skipped(rig, scene):
         expect_grasp(rig, scene, color_encoding='bgr8', depth_encoding='32FC1')[:3],
         reference[:3], atol=2e-3)
 
-    diag = diagnostics(client)
+    diag = node_diagnostics(client)
     assert int(diag['bad_frames']) >= 8
     assert node.popen.poll() is None, node.output()
     assert 'Traceback' not in node.output()

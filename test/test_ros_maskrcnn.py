@@ -20,7 +20,8 @@ from grasp_perception.camera import RigidTransform
 from grasp_perception.config import PipelineConfig
 from grasp_perception.pipeline import GraspPipeline
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
-from grasp_perception.ros.testing import replay_command, wait_until
+from grasp_perception.ros.testing import node_diagnostics, replay_command, wait_frames_handled
+from grasp_perception.ros.testing import wait_until
 from grasp_perception.segmentation.maskrcnn import build_maskrcnn
 from grasp_perception.sim.synth import synthesize
 from grasp_perception.training.train import train
@@ -87,15 +88,6 @@ def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-def diagnostics(client):
-    """Key/values of the node's newest /diagnostics status, or {}."""
-    for _, msg in reversed(client.received['/diagnostics']):
-        for status in msg.status:
-            if status.name.startswith('grasp_perception_node'):
-                return {kv.key: kv.value for kv in status.values}
-    return {}
-
-
 def test_training_lowers_the_loss_and_the_weights_load_back(data):
     """A few iterations lower the loss; the file rebuilds the same model twice."""
     losses = data['losses']
@@ -121,7 +113,7 @@ def test_node_with_trained_weights_publishes_grasps(data, client, record_propert
                              *maskrcnn_args(data['weights']), namespace='/camera'),
                 domain_id=DOMAIN, log_path=data['dir'] / 'node.log')
     try:
-        wait_until(lambda: diagnostics(client), timeout=60, what='the node', procs=[node])
+        wait_until(lambda: node_diagnostics(client), timeout=60, what='the node', procs=[node])
         assert 'segmenter=maskrcnn' in node.output()
         replay = Proc(replay_command(data['bag'], '--wait-subscribers', '1',
                                      '--topics', *CAMERA_TOPICS, '--rate', '0.25'),
@@ -131,24 +123,7 @@ def test_node_with_trained_weights_publishes_grasps(data, client, record_propert
         finally:
             replay.stop()
         n = len(data['frames'])
-
-        def settled(least):
-            # Every frame the node received is accounted for, and enough arrived.
-            d = diagnostics(client)
-            done = d and sum(int(d[k]) for k in (
-                'frames_processed', 'frames_dropped', 'bad_frames')) == int(d['frames_received'])
-            return d if done and int(d['frames_received']) >= least else None
-
-        try:
-            wait_until(lambda: settled(n - 1), timeout=60, what='the frames handled',
-                       procs=[node])
-        except TimeoutError as exc:
-            raise AssertionError(f'{exc}\ndiagnostics: {diagnostics(client)}') from None
-        try:
-            wait_until(lambda: settled(n), timeout=3, what='the last frame')
-        except TimeoutError:
-            pass  # best effort: on a loaded machine one image may be lost in transport
-        diag = settled(n - 1)
+        diag = wait_frames_handled(client, n, timeout=60, procs=[node])
         assert diag['bad_frames'] == '0', diag['last_error']
         assert diag['last_error'] == '', diag['last_error']
         arrays = wait_until(lambda: len(client.messages(f'{NS}/grasp_poses')) >= int(

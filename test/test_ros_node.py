@@ -18,7 +18,8 @@ from grasp_perception.bag import BagFrame, write_rgbd_bag
 from grasp_perception.camera import RigidTransform
 from grasp_perception.config import leaf_specs, params_yaml, PipelineConfig
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
-from grasp_perception.ros.testing import replay_command, wait_until
+from grasp_perception.ros.testing import node_diagnostics, replay_command, wait_frames_handled
+from grasp_perception.ros.testing import wait_until
 from grasp_perception.sim.scene import generate_scene
 import numpy as np
 import pytest
@@ -106,14 +107,6 @@ def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-def diagnostics(client, name='grasp_perception_node'):
-    for _, msg in reversed(client.received['/diagnostics']):
-        for status in msg.status:
-            if status.name.startswith(name):
-                return {kv.key: kv.value for kv in status.values}
-    return {}
-
-
 def pose_arrays(msg):
     p, q = msg.pose.position, msg.pose.orientation
     return np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
@@ -156,27 +149,10 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
     node = Proc(node_command('--params-file', str(data['params']), namespace='/camera'),
                 domain_id=DOMAIN, log_path=data['dir'] / 'node_camera.log')
     try:
-        wait_until(lambda: diagnostics(client), timeout=30, what='the node', procs=[node])
+        wait_until(lambda: node_diagnostics(client), timeout=30, what='the node', procs=[node])
         replay(data, 'replay_camera', '--topics', *CAMERA_TOPICS)
         n = len(data['frames'])
-
-        def settled(least):
-            # Every frame the node received is accounted for, and enough arrived.
-            d = diagnostics(client)
-            done = d and sum(int(d[k]) for k in (
-                'frames_processed', 'frames_dropped', 'bad_frames')) == int(d['frames_received'])
-            return d if done and int(d['frames_received']) >= least else None
-
-        try:
-            wait_until(lambda: settled(n - 1), timeout=30, what='the frames handled',
-                       procs=[node])
-        except TimeoutError as exc:
-            raise AssertionError(f'{exc}\ndiagnostics: {diagnostics(client)}') from None
-        try:
-            wait_until(lambda: settled(n), timeout=3, what='the last frame')
-        except TimeoutError:
-            pass  # best effort: on a loaded machine one image may be lost in transport
-        diag = settled(n - 1)
+        diag = wait_frames_handled(client, n, timeout=30, procs=[node])
         assert diag['bad_frames'] == '0', diag['last_error']
         poses = client.messages(topic)
         stamps = [stamp_ns(m) for m in poses]
@@ -267,8 +243,8 @@ def test_remaps_on_demand_mode_and_parameters(data, offline, client):
             '/cam2/rgb', '/cam2/depth', '/cam2/info'))]
         replay(data, 'replay_remap', '--topics', *CAMERA_TOPICS, '--rate', '4',
                *[arg for r in remaps for arg in ('--remap', r)])
-        wait_until(lambda: int(diagnostics(client).get('frames_received', 0)) >= 1, timeout=30,
-                   what='frames on the remapped topics', procs=[node])
+        wait_until(lambda: int(node_diagnostics(client).get('frames_received', 0)) >= 1,
+                   timeout=30, what='frames on the remapped topics', procs=[node])
         assert client.messages(topic) == []  # on demand: nothing without a request
         answer = client.call(service, Trigger.Request())
         assert answer.success, answer.message

@@ -208,3 +208,38 @@ def wait_until(predicate: Callable[[], Any], *, timeout: float, what: str,
             tails = '\n'.join(p.output()[-2000:] for p in procs)
             raise TimeoutError(f'timed out after {timeout} s waiting for {what}\n{tails}')
         time.sleep(interval)
+
+
+def node_diagnostics(client: 'Client', name: str = 'grasp_perception_node') -> dict:
+    """Return the key/values of the node's newest /diagnostics status, or {}."""
+    for _, msg in reversed(client.received['/diagnostics']):
+        for status in msg.status:
+            if status.name.startswith(name):
+                return {kv.key: kv.value for kv in status.values}
+    return {}
+
+
+def wait_frames_handled(client: 'Client', frames: int, *, timeout: float,
+                        procs: Sequence[Proc] = ()) -> dict:
+    """
+    Wait until the node has accounted for every frame it received; return its diagnostics.
+
+    At least ``frames - 1`` must arrive (on a loaded machine one image may be lost in
+    transport); the last one is waited for briefly, best effort.
+    """
+    def settled(least: int) -> dict | None:
+        d = node_diagnostics(client)
+        done = d and sum(int(d[k]) for k in (
+            'frames_processed', 'frames_dropped', 'bad_frames')) == int(d['frames_received'])
+        return d if done and int(d['frames_received']) >= least else None
+
+    try:
+        wait_until(lambda: settled(frames - 1), timeout=timeout, what='the frames handled',
+                   procs=procs)
+    except TimeoutError as exc:
+        raise AssertionError(f'{exc}\ndiagnostics: {node_diagnostics(client)}') from None
+    try:
+        wait_until(lambda: settled(frames), timeout=3, what='the last frame')
+    except TimeoutError:
+        pass
+    return settled(frames - 1)
