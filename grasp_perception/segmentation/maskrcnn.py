@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import CameraIntrinsics
+from ..checkpoint import load_torch_file
 from ..config import SegmentationConfig
 from ..types import CellGeometry, Segmentation
 
@@ -332,23 +333,23 @@ def read_weights(path: str | os.PathLike) -> tuple[dict, WeightsInfo]:
         raise WeightsError('no Mask R-CNN weights given (maskrcnn.weights is empty); '
                            'train some with `grasp-perception train`')
     p = Path(path)
-    if not p.is_file():
-        raise WeightsError(f'Mask R-CNN weights file {p} does not exist')
     metadata: dict = {}
-    try:
-        if p.suffix == '.safetensors':
+    if p.suffix != '.safetensors':
+        obj: Any = load_torch_file(p, what='Mask R-CNN weights file', error=WeightsError)
+    elif not p.is_file():
+        raise WeightsError(f'Mask R-CNN weights file {p} does not exist')
+    else:
+        try:
             from safetensors import safe_open
             with safe_open(str(p), framework='pt') as f:
                 metadata = dict(f.metadata() or {})
-                obj: Any = {k: f.get_tensor(k) for k in f.keys()}
-        else:
-            obj = torch.load(p, map_location='cpu', weights_only=True)
-    except ImportError as exc:
-        raise WeightsError(f'{p}: reading .safetensors needs the safetensors package '
-                           f'({exc})') from exc
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise WeightsError(f'Mask R-CNN weights file {p} is corrupt or not a torch '
-                           f'checkpoint: {type(exc).__name__}: {exc}') from exc
+                obj = {k: f.get_tensor(k) for k in f.keys()}
+        except ImportError as exc:
+            raise WeightsError(f'{p}: reading .safetensors needs the safetensors package '
+                               f'({exc})') from exc
+        except Exception as exc:  # safetensors raises many types for corrupt files
+            raise WeightsError(f'Mask R-CNN weights file {p} is corrupt or not a '
+                               f'safetensors file: {type(exc).__name__}: {exc}') from exc
     from_trainer = isinstance(obj, dict) and obj.get('format') == CHECKPOINT_FORMAT
     if from_trainer:
         metadata = {k: v for k, v in obj.items() if k not in ('state_dict', 'optimizer')}

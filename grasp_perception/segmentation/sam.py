@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from ..checkpoint import load_torch_file
 from ..config import SamConfig
 from ..types import Segmentation
 
@@ -62,13 +63,7 @@ def read_sam_checkpoint(path: str | os.PathLike, *, model_type: str) -> dict:
     """Load a SAM checkpoint safely and check that it is a ``model_type`` model."""
     import torch
     p = Path(path)
-    if not p.is_file():
-        raise SamWeightsError(f'SAM checkpoint {p} does not exist')
-    try:
-        obj = torch.load(p, map_location='cpu', weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise SamWeightsError(f'SAM checkpoint {p} is corrupt or not a torch checkpoint: '
-                              f'{type(exc).__name__}: {exc}') from exc
+    obj = load_torch_file(p, what='SAM checkpoint', error=SamWeightsError)
     if isinstance(obj, dict) and isinstance(obj.get('model'), dict):
         obj = obj['model']
     if not isinstance(obj, dict) or not obj or not all(

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from .dataset import CocoInstanceDataset, collate
+from ..checkpoint import load_torch_file
 from ..segmentation import maskrcnn as mr
 
 log = logging.getLogger(__name__)
@@ -371,13 +372,7 @@ def _load_resume(path: str | Path, model: Any, optimizer: Any, *, arch: str,
                  total: int, result: TrainResult, device: Any) -> int:
     import torch
     p = Path(path)
-    if not p.is_file():
-        raise ValueError(f'resume checkpoint {p} does not exist')
-    try:
-        obj = torch.load(p, map_location='cpu', weights_only=True)
-    except Exception as exc:  # torch raises many types for corrupt files
-        raise ValueError(f'resume checkpoint {p} is corrupt: {type(exc).__name__}: {exc}'
-                         ) from exc
+    obj = load_torch_file(p, what='resume checkpoint')
     if not isinstance(obj, dict) or not obj.get('resume'):
         raise ValueError(f'{p} is not a resume checkpoint (OUT.ckpt written by train)')
     for key, want in (('arch', arch), ('input', input), ('total', total)):
