@@ -117,8 +117,8 @@
       demote_occluded: true
       # Depth step just outside a mask that counts as an object lying over it (m). Range [0.001, 0.2].
       occluder_step_m: 0.008
-      # Share of the ring around a mask that must be occluders. Range [0.0, 1.0].
-      occluder_fraction: 0.03
+      # Share of the ring around a mask that must be occluders (lower values demote objects next to a taller neighbour or a split of the same object). Range [0.0, 1.0].
+      occluder_fraction: 0.12
     frames:
       # Robot base frame (REP-105).
       base_frame: "base_link"

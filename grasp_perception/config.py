@@ -189,7 +189,8 @@ class RankingConfig:
         0.008, 'Depth step just outside a mask that counts as an object lying over it (m).',
         min=0.001, max=0.2)
     occluder_fraction: float = param(
-        0.03, 'Share of the ring around a mask that must be occluders.', min=0.0, max=1.0)
+        0.12, 'Share of the ring around a mask that must be occluders (lower values demote '
+        'objects next to a taller neighbour or a split of the same object).', min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
