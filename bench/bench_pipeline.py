@@ -53,24 +53,32 @@ def frame_with(n_objects: int, seed: int):
     return scene, PipelineConfig().replace(scene.config_overrides())
 
 
-def geometry_ms(scene, config, seg, *, repeat: int) -> float:
-    """Median 'grasps' stage time (ms) of ``repeat`` runs on given masks."""
+def geometry_ms(scene, config, seg, *, repeat: int) -> tuple[float, float]:
+    """
+    Median 'grasps' stage time (ms) of ``repeat`` runs on given masks, and the CPU time.
+
+    The CPU time (this process's, per ``process()`` call, so it includes the
+    few checks around the stage) is what other workers on a shared machine
+    disturb least.
+    """
     pipe = GraspPipeline(config)
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
+        c = time.process_time()
         r = pipe.process(scene.rgb, scene.depth, scene.intrinsics,
                          camera_to_base=scene.camera_to_base, segmentation=seg)
+        cpu.append((time.process_time() - c) * 1e3)
         times.append(r.timing_ms['grasps'])
-    return float(np.median(times))
+    return float(np.median(times)), float(np.median(cpu))
 
 
 class StepTimer:
     """Wrap the pipeline module's step functions to time them (restored on exit)."""
 
-    STEPS = ('mask_centroid', 'find_hole_pair', 'skeleton_grasp_point', 'mask_major_axis',
-             'voxel_downsample', 'k_nearest', 'fit_plane', 'image_axis_on_plane',
-             'grasp_pose', 'edge_clearance', 'check_workspace', 'check_tilt', 'check_bin',
-             'check_seal')
+    STEPS = ('mask_centroid', 'fill_small_holes', 'find_hole_pair', 'skeleton_grasp_point',
+             'mask_major_axis', 'voxel_downsample', 'k_nearest', 'fit_plane',
+             'image_axis_on_plane', 'grasp_pose', 'edge_clearance', 'is_occluded',
+             'check_workspace', 'check_tilt', 'check_bin', 'check_seal')
 
     def __init__(self) -> None:
         self.ms: dict[str, list[float]] = defaultdict(list)
@@ -111,16 +119,17 @@ def main() -> None:
     truth = GroundTruth.from_scene(scene)
     seg = gt_segmentation(truth)
     n = len(seg)
-    ours = geometry_ms(scene, config, seg, repeat=args.repeat)
+    ours, ours_cpu = geometry_ms(scene, config, seg, repeat=args.repeat)
     original = pipeline_module.fit_plane
     pipeline_module.fit_plane = sklearn_plane
     try:
-        naive = geometry_ms(scene, config, seg, repeat=1)
+        naive, _ = geometry_ms(scene, config, seg, repeat=1)
     finally:
         pipeline_module.fit_plane = original
     print('\n1. geometry stage (ground-truth masks, 20-object medium scene, '
           f'{n} visible objects)')
-    print(f'   ours:                 {ours:8.2f} ms/frame  {ours / n:7.2f} ms/object')
+    print(f'   ours:                 {ours:8.2f} ms/frame  {ours / n:7.2f} ms/object  '
+          f'(CPU {ours_cpu:.2f} ms per process() call)')
     print(f'   sklearn TheilSen:     {naive:8.2f} ms/frame  {naive / n:7.2f} ms/object')
     print(f'   ratio sklearn / ours: {naive / ours:8.1f}x')
     # The plane fit alone on K nearest points of a tilted noisy patch.

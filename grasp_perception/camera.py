@@ -138,7 +138,9 @@ def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
 
 
 def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
-                      mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      mask: np.ndarray | None = None, *,
+                      window: tuple[int, int, int, int] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """
     Back-project the valid pixels of a depth image.
 
@@ -150,6 +152,9 @@ def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
         CameraIntrinsics
     mask : (H, W) bool, optional
         Only pixels inside the mask are returned.
+    window : (u0, v0, u1, v1) int, optional
+        Only pixels with ``u0 <= u < u1`` and ``v0 <= v < v1`` (clipped to the
+        image) are returned; only that part of the image is read.
 
     Returns
     -------
@@ -159,14 +164,21 @@ def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
     """
     if depth.shape != intrinsics.shape:
         raise ValueError(f'depth has shape {depth.shape}, intrinsics expect {intrinsics.shape}')
+    if mask is not None and mask.shape != depth.shape:
+        raise ValueError(f'mask has shape {mask.shape}, depth {depth.shape}')
+    u0, v0 = 0, 0
+    if window is not None:
+        h, w = depth.shape
+        u0, v0 = min(max(int(window[0]), 0), w), min(max(int(window[1]), 0), h)
+        u1, v1 = min(max(int(window[2]), u0), w), min(max(int(window[3]), v0), h)
+        depth = depth[v0:v1, u0:u1]
+        mask = None if mask is None else mask[v0:v1, u0:u1]
     valid = np.isfinite(depth)
     if mask is not None:
-        if mask.shape != depth.shape:
-            raise ValueError(f'mask has shape {mask.shape}, depth {depth.shape}')
         valid &= mask.astype(bool)
     v, u = np.nonzero(valid)
-    points = intrinsics.backproject(u, v, depth[v, u])
-    return points, np.stack([u, v], axis=1)
+    points = intrinsics.backproject(u + u0, v + v0, depth[v, u])
+    return points, np.stack([u + u0, v + v0], axis=1)
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:

@@ -13,12 +13,12 @@ import time
 
 import cv2
 import numpy as np
-from skimage.morphology import remove_small_holes
 
 from .camera import CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
-from .grasping.grasp_point import edge_clearance, mask_centroid, skeleton_grasp_point
+from .grasping.grasp_point import (edge_clearance, fill_small_holes, mask_centroid,
+                                   skeleton_grasp_point)
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
 from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
@@ -153,14 +153,22 @@ class GraspPipeline:
         if n_valid < max(3, g.min_valid_depth_fraction * area):
             return reject(RejectReason.LOW_VALID_DEPTH,
                           f'{n_valid} of {area} mask pixels have depth')
-        z_valid = d[valid]
-        # The median range of a large object needs no more than ~2000 samples.
-        z_med = float(np.median(z_valid[::max(1, len(z_valid) // 2000)]))
+        # The median range of a large object needs no more than ~2000 samples;
+        # np.median's value from one partition, without its overhead.
+        z_valid = d[valid][::max(1, n_valid // 2000)]
+        half = len(z_valid) // 2
+        if len(z_valid) % 2:
+            z_med = float(np.partition(z_valid, half)[half])
+        else:
+            z_valid = np.partition(z_valid, (half - 1, half))
+            z_med = float((z_valid[half - 1] + z_valid[half]) / 2)
         cup_px = cfg.suction.cup_radius_m * k.fx / z_med
         min_clear = (g.min_edge_distance_px or cup_px) + g.edge_margin_px
         # Pinhole dropouts inside the mask are not edges: fill holes smaller than
-        # the cup so the skeleton is not pushed towards the boundary.
-        region = remove_small_holes(valid, max_size=int(np.pi * cup_px ** 2)) & m
+        # the cup so the skeleton is not pushed towards the boundary (nothing to
+        # fill when every mask pixel has depth).
+        region = valid if n_valid == area else (
+            fill_small_holes(valid, max_area_px=int(np.pi * cup_px ** 2)) & m)
 
         # Grasp pixel and 2-D orientation.
         holes = find_hole_pair(m) if g.use_holes else None
@@ -180,9 +188,6 @@ class GraspPipeline:
             return reject(RejectReason.NO_GRASP_POINT, 'empty skeleton')
         pixel = np.asarray(pixel, dtype=np.float64)
         cand.pixel = pixel + offset
-        if axis_2d is None:
-            major = mask_major_axis(m)
-            axis_2d = major[0] if major is not None else None
 
         # The cup must fit on the mask at the grasp point's own depth; checked before
         # the plane fit because it is the most common rejection and cheap.
@@ -196,12 +201,13 @@ class GraspPipeline:
                           f'{clearance:.1f} px from the mask edge (< {min_clear_here:.1f})')
 
         # Only the object's points near the grasp pixel are back-projected: the
-        # window grows until it holds twice K voxels, which saves most of the work
-        # on large objects without changing which neighbours the fit sees.
-        points = self._object_points(valid, d, k, pixel, z_med)
+        # window grows until it holds twice K voxels (or a smaller one provably
+        # holds the same K nearest), which saves most of the work on large objects
+        # without changing which neighbours the fit sees.
+        query = k.backproject(pixel[0], pixel[1], query_z)
+        points = self._object_points(valid, d, k, pixel, z_med, query)
         if len(points) < 3:
             return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
-        query = k.backproject(pixel[0], pixel[1], query_z)
         nearest = k_nearest(points, query, k=g.knn_k)  # nearest first
         try:
             # A first fit on the closest points finds the local surface; the K
@@ -222,6 +228,9 @@ class GraspPipeline:
             position = query
         cand.position_camera = position
         cand.normal_camera = plane.normal
+        if axis_2d is None:  # only now: most objects are rejected before
+            major = mask_major_axis(m)
+            axis_2d = major[0] if major is not None else None
         axis_3d = None
         if axis_2d is not None:
             axis_3d = image_axis_on_plane(pixel, axis_2d, plane, k)
@@ -263,21 +272,58 @@ class GraspPipeline:
 
     def _object_points(self, valid: np.ndarray, depth: np.ndarray,
                        intrinsics: CameraIntrinsics, pixel: np.ndarray,
-                       z: float) -> np.ndarray:
-        """Voxel-downsampled object points around ``pixel`` holding >= K voxels."""
+                       z: float, query: np.ndarray | None = None) -> np.ndarray:
+        """
+        Voxel-downsampled object points around ``pixel`` holding >= 2 K voxels.
+
+        With ``query`` (the grasp point, camera frame) a window of half that
+        size is tried first and returned when it provably holds the same K
+        voxels nearest to ``query``: usually, at a quarter of the pixels.
+        """
         g = self.config.grasp
         voxel = g.voxel_size_m
         # Radius (m) of a disc holding K voxels, doubled for margin.
         radius = (2.0 * max(voxel, 0.001) * np.sqrt(g.knn_k / np.pi)
                   + self.config.suction.cup_radius_m)
         h, w = valid.shape
-        while True:
-            half = int(np.ceil(radius * intrinsics.fx / z)) + 1
+
+        def voxels(half: int) -> tuple[np.ndarray, int, int, int, int]:
             u0, u1 = max(int(pixel[0]) - half, 0), min(int(pixel[0]) + half + 1, w)
             v0, v1 = max(int(pixel[1]) - half, 0), min(int(pixel[1]) + half + 1, h)
             vv, uu = np.nonzero(valid[v0:v1, u0:u1])
-            pts = intrinsics.backproject(uu + u0, vv + v0, depth[vv + v0, uu + u0])
-            pts = voxel_downsample(pts, voxel_size=voxel)
+            # intrinsics.backproject's arithmetic, written into (3, N) rows, which
+            # voxel_downsample reads without a copy.
+            cols = np.empty((3, len(uu)))
+            cols[2] = depth[v0:v1, u0:u1][vv, uu]
+            cols[0] = (uu + u0 - intrinsics.cx) * cols[2] / intrinsics.fx
+            cols[1] = (vv + v0 - intrinsics.cy) * cols[2] / intrinsics.fy
+            return voxel_downsample(cols.T, voxel_size=voxel), u0, v0, u1, v1
+
+        if query is not None:
+            pts, u0, v0, u1, v1 = voxels(int(np.ceil(0.5 * radius * intrinsics.fx / z)) + 1)
+            if len(pts) >= g.knn_k:
+                # Every point of a voxel lies within sqrt(3) voxel of its centroid, so
+                # if all pixels whose points lie within r = (K-th nearest centroid
+                # distance + sqrt(3) voxel) of the query are inside this window, the
+                # voxels that near are complete here and in any larger window: the
+                # same K nearest. A point p with |p - q| <= r projects within
+                # f r |(q_z, q_x)| / ((q_z - r) q_z) pixels of q's pixel (in u; v alike).
+                diff = pts - query
+                d2 = np.einsum('ij,ij->i', diff, diff)
+                r = np.sqrt(np.partition(d2, g.knn_k - 1)[g.knn_k - 1]) + np.sqrt(3) * voxel
+                qx, qy, qz = query.tolist()
+                if qz > r:
+                    reach = r / ((qz - r) * qz)
+                    du = intrinsics.fx * reach * np.hypot(qz, qx) + 1.0  # +1 px: rounding
+                    dv = intrinsics.fy * reach * np.hypot(qz, qy) + 1.0
+                    # A side clipped to the crop has nothing of the object beyond it.
+                    if ((u0 == 0 or u0 <= pixel[0] - du) and (u1 == w or pixel[0] + du < u1)
+                            and (v0 == 0 or v0 <= pixel[1] - dv)
+                            and (v1 == h or pixel[1] + dv < v1)):
+                        return pts
+        while True:
+            half = int(np.ceil(radius * intrinsics.fx / z)) + 1
+            pts, u0, v0, u1, v1 = voxels(half)
             whole = u0 == 0 and v0 == 0 and u1 == w and v1 == h
             if len(pts) >= 2 * g.knn_k or whole:
                 return pts

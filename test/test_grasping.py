@@ -1,17 +1,18 @@
 """Known-answer tests of each geometric step of the grasp computation."""
 import cv2
-from grasp_perception.camera import CameraIntrinsics, RigidTransform
+from grasp_perception.camera import backproject_depth, CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, SuctionConfig, WorkspaceConfig
 from grasp_perception.grasping.filters import (
     approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace)
 from grasp_perception.grasping.grasp_point import (
-    edge_clearance, mask_centroid, skeleton_grasp_point)
+    edge_clearance, fill_small_holes, mask_centroid, skeleton_grasp_point)
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
     fit_plane, k_nearest, lstsq_plane, PlaneFit, theil_sen_plane, voxel_downsample)
 import numpy as np
 import pytest
+from skimage.morphology import remove_small_holes, skeletonize
 
 K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
 
@@ -91,6 +92,33 @@ def test_voxel_downsample_averages_each_voxel():
         voxel_downsample(pts, voxel_size=-1)
 
 
+def test_theil_sen_on_an_exact_plane_with_repeated_slopes():
+    # Noise-free, millimetre-quantised points: many subsets share one slope,
+    # so the spatial median sits on a sample (a zero distance) -- still exact.
+    pts, normal = tilted_plane(30, n=200, outliers=0.0, noise=0.0)
+    for p in (pts, np.round(pts, 3)):
+        with np.errstate(all='raise'):
+            fit = theil_sen_plane(p, rng=0)
+        assert angle_deg(fit.normal, normal) < 0.5
+
+
+def reference_voxels(pts, size):
+    keys = np.floor(pts / size).astype(np.int64)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    return np.array([pts[inverse == i].mean(axis=0) for i in range(inverse.max() + 1)])
+
+
+@pytest.mark.parametrize('spread', [0.02, 2.0])  # dense grid path, sparse (sorting) path
+def test_voxel_downsample_matches_a_reference(spread):
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(400, 3)) * [spread, spread, 0.01] + [0, 0, 0.7]
+    got = voxel_downsample(pts, voxel_size=0.003)
+    want = reference_voxels(pts, 0.003)
+    key = np.lexsort(got.T)
+    np.testing.assert_allclose(got[key], want[np.lexsort(want.T)], atol=1e-12)
+
+
 def test_k_nearest_matches_brute_force():
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(500, 3))
@@ -146,6 +174,75 @@ def test_skeleton_uses_valid_depth_and_handles_empty():
     assert mask_centroid(np.zeros((10, 10), bool)) is None
     with pytest.raises(ValueError):
         skeleton_grasp_point(np.zeros((10, 10, 3), bool))
+
+
+def random_blobs(rng, h=120, w=160):
+    """Draw a few overlapping ellipses with random pinholes (seeded)."""
+    m = np.zeros((h, w), np.uint8)
+    for _ in range(int(rng.integers(1, 4))):
+        center = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = (int(rng.integers(3, w // 2)), int(rng.integers(3, h // 2)))
+        cv2.ellipse(m, center, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    return m.astype(bool) & (rng.random((h, w)) > 0.02)
+
+
+def padded_distance(mask):
+    """Distance to the nearest pixel outside ``mask``, beyond the image counting as outside."""
+    pad = np.pad(mask, 1).astype(np.uint8)
+    return cv2.distanceTransform(pad, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
+def test_edge_clearance_is_the_distance_transform():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        mask = random_blobs(rng)
+        dist = padded_distance(mask)
+        vs, us = np.nonzero(mask)
+        for i in rng.integers(0, len(us), 20):
+            assert abs(edge_clearance(mask, (us[i], vs[i])) - dist[vs[i], us[i]]) < 1e-4
+    full = np.ones((100, 100), bool)  # far from any edge: the search window grows
+    assert edge_clearance(full, (50, 50)) == pytest.approx(50.0)
+    assert edge_clearance(full, (0, 7)) == pytest.approx(1.0)
+    assert edge_clearance(full, (120, 7)) == 0.0
+
+
+def test_skeleton_point_is_the_nearest_clear_skeleton_pixel():
+    # Against the definition: skeleton of the whole mask, clearance from a
+    # distance transform, the nearest clear pixel to the centroid.
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(30):
+        mask = random_blobs(rng)
+        if not mask.any():
+            continue
+        skel = skeletonize(mask)
+        dist = padded_distance(mask)
+        c = mask_centroid(mask)
+        for clear in (0.0, 6.0, 15.0):
+            p = skeleton_grasp_point(mask, min_clearance_px=clear)
+            ok = skel & (dist >= clear)
+            if not ok.any():
+                continue
+            vs, us = np.nonzero(ok)
+            d2 = (us - c[0]) ** 2 + (vs - c[1]) ** 2
+            assert (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2 == pytest.approx(d2.min())
+            assert ok[int(p[1]), int(p[0])]
+            checked += 1
+    assert checked > 30
+
+
+@pytest.mark.parametrize('max_area', [0, 1, 20, 500])
+def test_fill_small_holes_matches_skimage(max_area):
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        region = random_blobs(rng) & (rng.random((120, 160)) > 0.1)
+        want = remove_small_holes(region, max_size=max_area)
+        np.testing.assert_array_equal(fill_small_holes(region, max_area_px=max_area), want)
+    square = np.ones((40, 40), bool)
+    square[5:8, 5:8] = False     # 9 px hole
+    square[20:30, 20:30] = False  # 100 px hole
+    filled = fill_small_holes(square, max_area_px=20)
+    assert filled[5:8, 5:8].all() and not filled[20:30, 20:30].any()
 
 
 def crank(angle_deg, center=(150, 150)):
@@ -257,6 +354,21 @@ def test_seal_passes_on_a_flat_surface_and_fails_on_a_step():
     assert 'footprint' in check_seal(edge, K, plane, p, cfg)
     holes = np.full_like(depth, np.nan)
     assert 'no valid depth' in check_seal(holes, K, plane, p, cfg)
+
+
+def test_backproject_depth_window_is_the_clipped_subset():
+    rng = np.random.default_rng(4)
+    depth = rng.uniform(0.5, 1.0, (480, 640)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = np.nan
+    mask = rng.random(depth.shape) < 0.5
+    all_pts, all_px = backproject_depth(depth, K, mask)
+    for window in [(10, 20, 100, 90), (-5, -5, 700, 500), (630, 470, 700, 490), (50, 50, 50, 60)]:
+        pts, px = backproject_depth(depth, K, mask, window=window)
+        u0, v0, u1, v1 = window
+        inside = (all_px[:, 0] >= u0) & (all_px[:, 0] < u1) & (all_px[:, 1] >= v0) & (
+            all_px[:, 1] < v1)
+        np.testing.assert_array_equal(px, all_px[inside])
+        np.testing.assert_array_equal(pts, all_pts[inside])
 
 
 def test_rigid_transform_round_trip():

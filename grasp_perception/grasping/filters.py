@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from .surface_normal import PlaneFit
-from ..camera import CameraIntrinsics
+from ..camera import backproject_depth, CameraIntrinsics
 from ..config import BinConfig, SuctionConfig, WorkspaceConfig
 
 
@@ -86,7 +86,8 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     # 2.5 sigma of the depth noise at this range (sigma grows with range squared).
     tol = max(config.seal_tolerance_m, 2.5 * config.depth_noise_at_1m_m * z * z)
     r = config.cup_radius_m
-    u, v = intrinsics.project(position[None])[0]
+    u = intrinsics.fx * position[0] / z + intrinsics.cx
+    v = intrinsics.fy * position[1] / z + intrinsics.cy
     # The footprint projects to at most r * f / z' pixels; widen for tilted planes.
     half = int(np.ceil(1.5 * r * max(intrinsics.fx, intrinsics.fy) / z)) + 1
     h, w = depth.shape
@@ -94,28 +95,39 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     v0, v1 = max(int(v) - half, 0), min(int(v) + half + 1, h)
     if u0 >= u1 or v0 >= v1:
         return 'cup footprint outside the image'
-    patch = depth[v0:v1, u0:u1]
-    vv, uu = np.nonzero(np.isfinite(patch))
-    if len(uu) == 0:
+    pts, _ = backproject_depth(depth, intrinsics, window=(u0, v0, u1, v1))
+    if len(pts) == 0:
         return 'no valid depth under the cup'
-    pts = intrinsics.backproject(uu + u0, vv + v0, patch[vv, uu])
     d = plane.signed_distance(pts)
-    tangential = (pts - position) - np.outer(d, plane.normal)
+    tangential = (pts - position) - d[:, None] * plane.normal  # np.outer's values
     inside = np.einsum('ij,ij->i', tangential, tangential) <= r * r
-    n_inside = int(inside.sum())
+    n_inside = int(np.count_nonzero(inside))
     expected = np.pi * (r * intrinsics.fx / z) * (r * intrinsics.fy / z) * abs(plane.normal[2])
     if n_inside < max(5, 0.3 * expected):
         return f'only {n_inside} valid depth points under the cup'
     d = d[inside]
-    frac = float(np.mean(np.abs(d) <= tol))
+    frac = np.count_nonzero(np.abs(d) <= tol) / len(d)
     if frac < config.seal_min_fraction:
         return (f'{frac * 100:.0f}% of the cup footprint on the plane '
                 f'(< {config.seal_min_fraction * 100:.0f}%)')
     # A robust maximum: single noisy pixels must not veto a grasp.
-    above = float(np.percentile(d, 98))
+    above = _percentile(d, 98.0)
     if above > 2 * tol:
         return f'something {above * 1000:.1f} mm above the cup plane'
     return None
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    """``np.percentile(x, q)`` (linear method) of a 1-D finite array, without its overhead."""
+    n = len(x)
+    index = (n - 1) * (q / 100)
+    lo = int(np.floor(index))
+    hi = min(lo + 1, n - 1)
+    part = np.partition(x, (lo, hi))
+    a, b = float(part[lo]), float(part[hi])
+    t = index - lo
+    # numpy's lerp: from the nearer end, so t = 0 and t = 1 give the end values exactly.
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
 def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, int], *,

@@ -11,6 +11,11 @@ import numpy as np
 from skimage.morphology import skeletonize
 
 
+# Crops (pixels) above which the nearest skeleton pixel's clearance is tested on
+# its own before the crop's distance transform is computed.
+_LARGE_CROP_PX = 4000
+
+
 def _check_mask(mask: np.ndarray) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.ndim != 2:
@@ -33,7 +38,7 @@ def mask_centroid(mask: np.ndarray) -> np.ndarray | None:
 
     """
     mask = _check_mask(mask)
-    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+    m = cv2.moments(mask.view(np.uint8), binaryImage=True)
     if m['m00'] <= 0:
         return None
     return np.array([m['m10'] / m['m00'], m['m01'] / m['m00']])
@@ -70,28 +75,83 @@ def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
         raise ValueError(f'valid has shape {valid.shape}, mask {mask.shape}')
     if centroid is None:
         centroid = mask_centroid(mask)
-    if centroid is None or not region.any():
-        return None
     # Work on the bounding box only: skeletonisation dominates the cost otherwise.
-    ys, xs = np.nonzero(region)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    crop = np.pad(region[y0:y1, x0:x1], 1)
-    skel = skeletonize(crop)
-    clearance = cv2.distanceTransform(crop.astype(np.uint8), cv2.DIST_L2,
-                                      cv2.DIST_MASK_PRECISE)
-    sv, su = np.nonzero(skel)
-    if len(su) == 0:
-        sv, su = np.nonzero(crop)
-    clear = clearance[sv, su]
-    ok = clear >= min_clearance_px
-    if min_clearance_px > 0 and not ok.any():
-        best = np.argmax(clear)
-        return np.array([su[best] + x0 - 1, sv[best] + y0 - 1], dtype=np.float64)
+    x0, y0, w, h = cv2.boundingRect(region.view(np.uint8))
+    if centroid is None or w == 0:
+        return None
+    crop = np.zeros((h + 2, w + 2), np.uint8)
+    crop[1:-1, 1:-1] = region[y0:y0 + h, x0:x0 + w]
+    skel = skeletonize(crop.view(bool))
+    if not skel.any():
+        skel = crop.view(bool)
+    # Pixel (u, v) of the crop is (u + x0 - 1, v + y0 - 1) in the input.
+    cu, cv = centroid[0] - x0 + 1, centroid[1] - y0 + 1
+    if min_clearance_px > 0 and crop.size > _LARGE_CROP_PX:
+        # On a large crop the nearest skeleton pixel is usually clear enough,
+        # and testing it costs far less than the whole distance transform.
+        sv, su = np.nonzero(skel)
+        i = int(np.argmin((su - cu) ** 2 + (sv - cv) ** 2))
+        if _is_clear(crop, int(sv[i]), int(su[i]), min_clearance_px):
+            return np.array([su[i] + x0 - 1, sv[i] + y0 - 1], dtype=np.float64)
     if min_clearance_px > 0:
-        su, sv = su[ok], sv[ok]
-    d2 = (su + x0 - 1 - centroid[0]) ** 2 + (sv + y0 - 1 - centroid[1]) ** 2
-    i = int(np.argmin(d2))
+        clearance = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        ok = skel & (clearance >= min_clearance_px)
+        if not ok.any():
+            # None is clear enough: the clearest, the first in raster order among
+            # equal distances (which the transform may round apart by an ulp).
+            clear = np.where(skel, clearance, -1.0)
+            sv, su = np.nonzero(clear >= clear.max() - 1e-4)
+            return np.array([su[0] + x0 - 1, sv[0] + y0 - 1], dtype=np.float64)
+        skel = ok
+    sv, su = np.nonzero(skel)
+    i = int(np.argmin((su - cu) ** 2 + (sv - cv) ** 2))
     return np.array([su[i] + x0 - 1, sv[i] + y0 - 1], dtype=np.float64)
+
+
+def _is_clear(crop: np.ndarray, v: int, u: int, radius: float) -> bool:
+    """
+    Whether no zero pixel of ``crop`` lies nearer than ``radius`` to ``(u, v)``.
+
+    ``crop`` ends in a ring of zeros, so nothing beyond it can be nearer than
+    the ring and the window may be clipped to it.
+    """
+    r = int(np.ceil(radius))
+    v0, u0 = max(v - r, 0), max(u - r, 0)
+    ov, ou = np.nonzero(crop[v0:v + r + 1, u0:u + r + 1] == 0)
+    return len(ov) == 0 or int(np.min((ov + v0 - v) ** 2 + (ou + u0 - u) ** 2)) >= radius ** 2
+
+
+def fill_small_holes(region: np.ndarray, *, max_area_px: int) -> np.ndarray:
+    """
+    Fill the holes of ``region`` of at most ``max_area_px`` pixels.
+
+    A hole is a 4-connected component of ``~region`` (one touching the array's
+    border included), as in ``skimage.morphology.remove_small_holes(region,
+    max_size=max_area_px)``, whose result this returns.
+
+    Parameters
+    ----------
+    region : (H, W) bool
+        E.g. a mask's pixels with valid depth.
+    max_area_px : int
+        Largest hole filled (pixels); <= 0 returns a copy.
+
+    Returns
+    -------
+    (H, W) bool
+
+    """
+    region = _check_mask(region)
+    if max_area_px <= 0:
+        return region.copy()
+    # Labels alone and a bincount are several times cheaper than the stats.
+    _, labels = cv2.connectedComponents((~region).view(np.uint8), connectivity=4,
+                                        ltype=cv2.CV_32S)
+    small = np.bincount(labels.ravel()) <= max_area_px
+    small[0] = False  # label 0: the region itself
+    if not small.any():
+        return region.copy()
+    return region | small[labels]
 
 
 def edge_clearance(mask: np.ndarray, pixel: np.ndarray) -> float:
@@ -101,8 +161,21 @@ def edge_clearance(mask: np.ndarray, pixel: np.ndarray) -> float:
     h, w = mask.shape
     if not (0 <= u < w and 0 <= v < h) or not mask[v, u]:
         return 0.0
-    ys, xs = np.nonzero(mask)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    crop = np.pad(mask[y0:y1, x0:x1], 1).astype(np.uint8)
-    dist = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return float(dist[v - y0 + 1, u - x0 + 1])
+    # The nearest outside pixel in a square window around the pixel (beyond
+    # the image counts as outside): once one lies within the window's inscribed
+    # radius, none beyond the window can be nearer, so this is the exact
+    # Euclidean distance transform's value at a fraction of the cost.
+    r = 16  # most grasp pixels lie about a cup radius (~10 px) from the edge
+    while True:
+        win = np.zeros((2 * r + 1, 2 * r + 1), bool)
+        u0, v0 = max(u - r, 0), max(v - r, 0)
+        u1, v1 = min(u + r + 1, w), min(v + r + 1, h)
+        win[v0 - v + r:v1 - v + r, u0 - u + r:u1 - u + r] = mask[v0:v1, u0:u1]
+        dv, du = np.nonzero(~win)
+        if len(du) == 0:
+            r *= 2
+            continue
+        d2 = int(np.min((du - r) ** 2 + (dv - r) ** 2))
+        if d2 <= r * r:
+            return float(np.sqrt(d2))
+        r = int(np.ceil(np.sqrt(d2)))  # the nearest lies within this radius

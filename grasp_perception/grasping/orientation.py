@@ -27,7 +27,7 @@ def mask_major_axis(mask: np.ndarray) -> tuple[np.ndarray, float] | None:
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f'mask must be (H, W), got shape {mask.shape}')
-    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+    m = cv2.moments(mask.astype(bool, copy=False).view(np.uint8), binaryImage=True)
     if m['m00'] <= 0:
         return None
     cov = np.array([[m['mu20'], m['mu11']], [m['mu11'], m['mu02']]]) / m['m00']
@@ -95,8 +95,8 @@ def find_hole_pair(mask: np.ndarray, *, min_hole_area_px: float = 12.0,
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f'mask must be (H, W), got shape {mask.shape}')
-    contours, hierarchy = cv2.findContours(mask.astype(np.uint8), cv2.RETR_CCOMP,
-                                           cv2.CHAIN_APPROX_NONE)
+    contours, hierarchy = cv2.findContours(mask.astype(bool, copy=False).view(np.uint8),
+                                           cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return None
     holes = []

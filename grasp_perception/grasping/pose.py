@@ -38,7 +38,9 @@ def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> 
         if np.linalg.norm(x) > 1e-6 * max(np.linalg.norm(axis), 1e-12):
             x /= np.linalg.norm(x)
             break
-    y = np.cross(z, x)
+    # z x x written out: np.cross costs tens of microseconds on 3-vectors.
+    (z0, z1, z2), (x0, x1, x2) = z.tolist(), x.tolist()
+    y = np.array([z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0])
     return np.stack([x, y, z], axis=1)
 
 
@@ -52,13 +54,12 @@ def image_axis_on_plane(pixel: np.ndarray, axis_2d: np.ndarray, plane: PlaneFit,
     plane; the difference of the hits is the 3-D direction (unit, camera frame),
     or None when a ray misses the plane.
     """
-    pixel = np.asarray(pixel, dtype=np.float64)
-    axis_2d = np.asarray(axis_2d, dtype=np.float64)
-    rays = intrinsics.backproject(np.array([pixel[0], pixel[0] + step_px * axis_2d[0]]),
-                                  np.array([pixel[1], pixel[1] + step_px * axis_2d[1]]),
-                                  np.ones(2))
-    a = plane.intersect_ray(rays[0])
-    b = plane.intersect_ray(rays[1])
+    u, v = np.asarray(pixel, dtype=np.float64).tolist()
+    du, dv = np.asarray(axis_2d, dtype=np.float64).tolist()
+    k = intrinsics
+    a = plane.intersect_ray(np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0]))
+    b = plane.intersect_ray(np.array([(u + step_px * du - k.cx) / k.fx,
+                                      (v + step_px * dv - k.cy) / k.fy, 1.0]))
     if a is None or b is None or np.linalg.norm(b - a) < 1e-12:
         return None
     return (b - a) / np.linalg.norm(b - a)

@@ -15,11 +15,15 @@ from itertools import combinations
 import numpy as np
 
 
+# Row orders giving a cross product's components: (a x b)_i = a_j b_k - a_k b_j.
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def _check_points(points: np.ndarray, name: str = 'points') -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f'{name} must be (N, 3), got shape {points.shape}')
-    if not np.all(np.isfinite(points)):
+    if not np.isfinite(points).all():
         raise ValueError(f'{name} contain non-finite values')
     return points
 
@@ -45,21 +49,35 @@ def voxel_downsample(points: np.ndarray, *, voxel_size: float) -> np.ndarray:
         raise ValueError(f'voxel_size must be >= 0, got {voxel_size}')
     if voxel_size == 0 or len(points) == 0:
         return points.copy()
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    cols = np.ascontiguousarray(points.T)  # (3, N): row-wise reductions are far faster
+    keys = np.floor(cols / voxel_size).astype(np.int64)
+    keys -= keys.min(axis=1, keepdims=True)
+    dims = keys.max(axis=1) + 1
+    flat = (keys[0] * dims[1] + keys[1]) * dims[2] + keys[2]
+    n_cells = int(dims[0]) * int(dims[1]) * int(dims[2])  # Python ints: no overflow
+    if n_cells <= 16 * len(points) + 4096:
+        # Dense sums over the grid replace np.unique's sort; the voxels come out
+        # in the same (ascending key) order, with the same sums.
+        counts = np.bincount(flat, minlength=n_cells)
+        occupied = np.flatnonzero(counts)
+        sums = np.stack([np.bincount(flat, weights=c, minlength=n_cells)[occupied]
+                         for c in cols], axis=1)
+        return sums / counts[occupied, None]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inverse = inverse.ravel()
     # bincount sums per voxel an order of magnitude faster than np.add.at.
-    sums = np.stack([np.bincount(inverse, weights=points[:, i], minlength=len(counts))
-                     for i in range(3)], axis=1)
+    sums = np.stack([np.bincount(inverse, weights=c, minlength=len(counts)) for c in cols],
+                    axis=1)
     return sums / counts[:, None]
 
 
 def k_nearest(points: np.ndarray, query: np.ndarray, *, k: int) -> np.ndarray:
     """
     Return the ``k`` points nearest to ``query`` (all when fewer), nearest first.
+
+    Equal distances (common on a pixel grid with quantised depth) are ordered
+    by the points' coordinates, so the result does not depend on the order of
+    ``points``.
 
     Parameters
     ----------
@@ -74,12 +92,16 @@ def k_nearest(points: np.ndarray, query: np.ndarray, *, k: int) -> np.ndarray:
     points = _check_points(points)
     if k < 1:
         raise ValueError(f'k must be >= 1, got {k}')
-    d2 = np.sum((points - np.asarray(query, dtype=np.float64)) ** 2, axis=1)
+    diff = points - np.asarray(query, dtype=np.float64)
+    d2 = np.einsum('ij,ij->i', diff, diff)
     if len(points) > k:
-        idx = np.argpartition(d2, k - 1)[:k]
+        # All points as near as the k-th (ties included), then the first k of them.
+        idx = np.flatnonzero(d2 <= np.partition(d2, k - 1)[k - 1])
     else:
         idx = np.arange(len(points))
-    return points[idx[np.argsort(d2[idx])]]
+    near = points[idx]
+    order = np.lexsort((near[:, 2], near[:, 1], near[:, 0], d2[idx]))[:k]
+    return near[order]
 
 
 @dataclass(frozen=True)
@@ -113,7 +135,7 @@ class PlaneFit:
 
 
 def _orient(normal: np.ndarray, point: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
-    normal = normal / np.linalg.norm(normal)
+    normal = normal / np.sqrt(normal @ normal)  # np.linalg.norm's value, cheaper
     return -normal if (viewpoint - point) @ normal < 0 else normal
 
 
@@ -138,22 +160,53 @@ def lstsq_plane(points: np.ndarray, *, viewpoint: np.ndarray | None = None) -> P
     if s[1] < 1e-9:
         raise ValueError('points are collinear: no plane')
     normal = _orient(vt[2], centre, viewpoint)
-    mad = float(np.median(np.abs((points - centre) @ normal)))
+    mad = _median(np.abs((points - centre) @ normal))
     return PlaneFit(normal, centre, mad)
 
 
-def _spatial_median(x: np.ndarray, *, iterations: int = 30, tol: float = 1e-5) -> np.ndarray:
-    """Weiszfeld's geometric median of (M, D) samples."""
-    y = np.median(x, axis=0)
-    for _ in range(iterations):
-        diff = x - y
-        w = 1.0 / np.maximum(np.sqrt(np.einsum('ij,ij->i', diff, diff)), 1e-12)
-        y_new = w @ x / w.sum()
-        step = y_new - y
-        y = y_new
-        if step @ step < tol * tol:
-            break
-    return y
+def _median(x: np.ndarray) -> float:
+    """Median of a 1-D finite float array: np.median's value without its overhead."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def _spatial_median(xy1: np.ndarray, *, iterations: int = 30,
+                    tol: float = 1e-5) -> tuple[float, float]:
+    """Weiszfeld's geometric median of 2-D samples, given as rows ``[x; y; 1]`` (3, M)."""
+    # At a few hundred samples the cost is the number of numpy calls per
+    # iteration: complex distances, and one product giving both weighted sums
+    # and the weight total, keep it at four.
+    m = xy1.shape[1]
+    k = m // 2
+    if m % 2:
+        cx, cy = np.partition(xy1[:2], k, axis=1)[:, k].tolist()
+    else:
+        part = np.partition(xy1[:2], (k - 1, k), axis=1)
+        cx, cy = ((part[:, k - 1] + part[:, k]) / 2).tolist()
+    z = np.ascontiguousarray(xy1[:2].T).view(np.complex128).ravel()  # x + iy
+    w = np.empty(m)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        for _ in range(iterations):
+            np.abs(z - complex(cx, cy), out=w)
+            np.divide(1.0, w, out=w)
+            sx, sy, sw = (xy1 @ w).tolist()
+            if not sw < 1e12:
+                # A sample within 1e-12 of the estimate (exact data repeat
+                # slopes): floor the distances; with every weight below 1e12
+                # the floor changes nothing, so it is skipped otherwise.
+                np.abs(z - complex(cx, cy), out=w)
+                np.divide(1.0, np.maximum(w, 1e-12, out=w), out=w)
+                sx, sy, sw = (xy1 @ w).tolist()
+            nx, ny = sx / sw, sy / sw
+            step2 = (nx - cx) ** 2 + (ny - cy) ** 2
+            cx, cy = nx, ny
+            if step2 < tol * tol:
+                break
+    return cx, cy
 
 
 def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
@@ -196,13 +249,20 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
         raise ValueError(f'n_subsets must be >= 1, got {n_subsets}')
     viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
     rng = np.random.default_rng(rng)
-    centre = np.median(points, axis=0)
+    # Column-wise median in one partition of the transposed copy.
+    cols = np.ascontiguousarray(points.T)
+    k = n // 2
+    if n % 2:
+        centre = np.partition(cols, k, axis=1)[:, k]
+    else:
+        part = np.partition(cols, (k - 1, k), axis=1)
+        centre = (part[:, k - 1] + part[:, k]) / 2
     local = points - centre
     _, s, vt = np.linalg.svd(local, full_matrices=False)
     if s[1] < 1e-9:
         raise ValueError('points are collinear: no plane')
     rot = vt  # rows: local x, y, z (z = least variance)
-    q = local @ rot.T
+    q = rot @ local.T  # (3, N) local coordinates, one row per axis
     if n <= 20:
         # Few points: all subsets (or a sample of them) without repeats.
         triples = np.array(list(combinations(range(n), 3)))
@@ -211,24 +271,33 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
     else:
         # Repeated indices give a zero cross product and are dropped below.
         triples = rng.integers(0, n, size=(n_subsets, 3))
-    p0, p1, p2 = q[triples[:, 0]], q[triples[:, 1]], q[triples[:, 2]]
-    nrm = np.cross(p1 - p0, p2 - p0)
-    nz = nrm[:, 2]
-    # Keep well-conditioned subsets: non-degenerate and not near vertical locally.
-    good = np.abs(nz) > 0.2 * np.linalg.norm(nrm, axis=1)
-    good &= np.abs(nz) > 1e-12
-    if good.sum() < 3:
+    # The two edges of each subset's triangle from its first point, (3 axes, S)
+    # each, and their cross product written out with rolled rows (np.cross costs
+    # more than the arithmetic at these sizes).
+    corners = q[:, triples]
+    e1 = corners[:, :, 1] - corners[:, :, 0]
+    e2 = corners[:, :, 2] - corners[:, :, 0]
+    nrm = e1[_NEXT] * e2[_PREV] - e1[_PREV] * e2[_NEXT]
+    nx, ny, nz = nrm
+    # Keep well-conditioned subsets: non-degenerate and not near vertical locally
+    # (|nz| > 0.2 |n|, compared squared).
+    nz2 = nz * nz
+    good = (nz2 > 0.04 * (nx * nx + ny * ny + nz2)) & (np.abs(nz) > 1e-12)
+    n_good = int(np.count_nonzero(good))
+    if n_good < 3:
         return lstsq_plane(points, viewpoint=viewpoint)
-    slopes = -nrm[good, :2] / nz[good, None]
-    ab = _spatial_median(slopes)
-    c = np.median(q[:, 2] - q[:, :2] @ ab)
-    normal_local = np.array([-ab[0], -ab[1], 1.0])
-    normal = rot.T @ normal_local
-    point = centre + rot.T @ np.array([0.0, 0.0, c])
-    normal = _orient(normal, point, viewpoint)
+    # Each subset's slopes (a, b) = -(nx, ny) / nz, with a row of ones for the
+    # weighted sums of the spatial median.
+    slopes = np.ones((3, n_good))
+    np.divide(nrm[:2, good], -nz[good], out=slopes[:2])
+    a, b = _spatial_median(slopes)
+    normal_local = np.array([-a, -b, 1.0])
+    c = _median(q[2] - a * q[0] - b * q[1])
+    point = centre + c * rot[2]
+    normal = _orient(rot.T @ normal_local, point, viewpoint)
     if refine:
         normal, point = _refine_on_inliers(points, normal, point, viewpoint)
-    mad = float(np.median(np.abs((points - point) @ normal)))
+    mad = _median(np.abs((points - point) @ normal))
     return PlaneFit(normal, point, mad)
 
 
@@ -240,12 +309,12 @@ def _refine_on_inliers(points: np.ndarray, normal: np.ndarray, point: np.ndarray
     Theil-Sen locates the plane despite outliers but is statistically less
     efficient than least squares; refitting its inliers recovers the efficiency.
     """
-    r = (points - point) @ normal
-    sigma = 1.4826 * np.median(np.abs(r))
-    inliers = points[np.abs(r) <= max(2.5 * sigma, 1e-5)]
+    r = np.abs((points - point) @ normal)
+    sigma = 1.4826 * _median(r)
+    inliers = points[r <= max(2.5 * sigma, 1e-5)]
     if len(inliers) < max(3, len(points) // 3):
         return normal, point
-    centre = inliers.mean(axis=0)
+    centre = inliers.sum(axis=0) / len(inliers)  # = mean(axis=0), cheaper
     _, s, vt = np.linalg.svd(inliers - centre, full_matrices=False)
     if s[1] < 1e-9:
         return normal, point
