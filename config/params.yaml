@@ -75,6 +75,8 @@
     grasp:
       # Grasp pixel: mask centroid projected onto the skeleton, or the raw centroid (baseline). One of skeleton, centroid.
       grasp_point: "skeleton"
+      # Grasp points tried per object: when one fails the seal or tilt check, the next is the interior point nearest the centroid, a cup radius clear of the mask edge and a cup diameter from those tried. Range [1, 50].
+      max_attempts: 4
       # Parts with two interior holes: orientation from the big hole to the small one, grasp point halfway (first paper).
       use_holes: true
       # Plane fit for the approach normal. One of theil_sen, lstsq.
@@ -117,7 +119,7 @@
       demote_occluded: true
       # Depth step just outside a mask that counts as an object lying over it (m). Range [0.001, 0.2].
       occluder_step_m: 0.008
-      # Share of the ring around a mask that must be occluders (lower values demote objects next to a taller neighbour or a split of the same object). Range [0.0, 1.0].
+      # Share of the ring around a mask (its pixels with depth on both sides) that must be occluders; lower values demote objects next to a taller neighbour or a split of the same object. Range [0.0, 1.0].
       occluder_fraction: 0.12
     frames:
       # Robot base frame (REP-105).

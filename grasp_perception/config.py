@@ -129,6 +129,10 @@ class GraspConfig:
     grasp_point: str = param(
         'skeleton', 'Grasp pixel: mask centroid projected onto the skeleton, or the raw '
         'centroid (baseline).', choices=('skeleton', 'centroid'))
+    max_attempts: int = param(
+        4, 'Grasp points tried per object: when one fails the seal or tilt check, the next '
+        'is the interior point nearest the centroid, a cup radius clear of the mask edge and '
+        'a cup diameter from those tried.', min=1, max=50)
     use_holes: bool = param(
         True, 'Parts with two interior holes: orientation from the big hole to the small '
         'one, grasp point halfway (first paper).')
@@ -189,8 +193,9 @@ class RankingConfig:
         0.008, 'Depth step just outside a mask that counts as an object lying over it (m).',
         min=0.001, max=0.2)
     occluder_fraction: float = param(
-        0.12, 'Share of the ring around a mask that must be occluders (lower values demote '
-        'objects next to a taller neighbour or a split of the same object).', min=0.0, max=1.0)
+        0.12, 'Share of the ring around a mask (its pixels with depth on both sides) that '
+        'must be occluders; lower values demote objects next to a taller neighbour or a '
+        'split of the same object.', min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ the filters, and ranking by height in the base frame.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 import time
 
 import cv2
@@ -17,11 +18,11 @@ import numpy as np
 from .camera import CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
-from .grasping.grasp_point import (edge_clearance, fill_small_holes, mask_centroid,
-                                   skeleton_grasp_point)
+from .grasping.grasp_point import (edge_clearance, fallback_grasp_pixels, fill_small_holes,
+                                   mask_centroid, skeleton_grasp_point)
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
-from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
+from .grasping.surface_normal import fit_plane, k_nearest, median, voxel_downsample
 from .segmentation.base import build_segmenter, Segmenter
 from .types import CellGeometry, GraspCandidate, PipelineResult, RejectReason, Segmentation
 
@@ -40,6 +41,23 @@ def check_rgb(rgb: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if rgb.shape[:2] != tuple(shape):
         raise ValueError(f'rgb has shape {rgb.shape[:2]}, depth {tuple(shape)}')
     return rgb
+
+
+# Rejections that another point of the same object may avoid.
+_RETRY_REASONS = (RejectReason.SEAL, RejectReason.TILT)
+
+
+@dataclass(frozen=True)
+class _ObjectCrop:
+    """One object's mask bounding box and what every grasp attempt on it reads."""
+
+    mask: np.ndarray          # (H, W) bool, full frame
+    box: tuple                # (x0, y0, x1, y1) pixels of the crop in the frame
+    m: np.ndarray             # mask, cropped
+    d: np.ndarray             # depth (m, NaN invalid), cropped
+    valid: np.ndarray         # m & finite depth
+    k: CameraIntrinsics       # intrinsics of the crop
+    z_med: float              # median range of the object (m)
 
 
 class GraspPipeline:
@@ -153,15 +171,8 @@ class GraspPipeline:
         if n_valid < max(3, g.min_valid_depth_fraction * area):
             return reject(RejectReason.LOW_VALID_DEPTH,
                           f'{n_valid} of {area} mask pixels have depth')
-        # The median range of a large object needs no more than ~2000 samples;
-        # np.median's value from one partition, without its overhead.
-        z_valid = d[valid][::max(1, n_valid // 2000)]
-        half = len(z_valid) // 2
-        if len(z_valid) % 2:
-            z_med = float(np.partition(z_valid, half)[half])
-        else:
-            z_valid = np.partition(z_valid, (half - 1, half))
-            z_med = float((z_valid[half - 1] + z_valid[half]) / 2)
+        # The median range of a large object needs no more than ~2000 samples.
+        z_med = median(d[valid][::max(1, n_valid // 2000)])
         cup_px = cfg.suction.cup_radius_m * k.fx / z_med
         min_clear = (g.min_edge_distance_px or cup_px) + g.edge_margin_px
         # Pinhole dropouts inside the mask are not edges: fill holes smaller than
@@ -187,7 +198,37 @@ class GraspPipeline:
         if pixel is None:
             return reject(RejectReason.NO_GRASP_POINT, 'empty skeleton')
         pixel = np.asarray(pixel, dtype=np.float64)
-        cand.pixel = pixel + offset
+        crop = _ObjectCrop(mask, (x0, y0, x1, y1), m, d, valid, k, z_med)
+        first = self._grasp_at(crop, cand, pixel, axis_2d, depth, intrinsics, cam_to_base, rng)
+        if first.reason not in _RETRY_REASONS or g.max_attempts < 2:
+            return first
+        # A cup that does not seal or is too tilted at the first point (a crease,
+        # a step between merged objects, a curved side) may fit elsewhere on the
+        # object: try other interior points, nearest the centroid first.
+        others = fallback_grasp_pixels(region, centroid=centroid, tried=pixel,
+                                       min_clearance_px=min_clear, spacing_px=2.0 * cup_px,
+                                       count=g.max_attempts - 1)
+        for attempt, alt in enumerate(others, start=1):
+            retry = GraspCandidate(instance=index, pixel=alt + offset, mask_area_px=area,
+                                   attempt=attempt)
+            retry = self._grasp_at(crop, retry, alt, axis_2d, depth, intrinsics, cam_to_base,
+                                   rng)
+            if retry.accepted:
+                return retry
+        return first
+
+    def _grasp_at(self, crop: _ObjectCrop, cand: GraspCandidate, pixel: np.ndarray,
+                  axis_2d: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics,
+                  cam_to_base: RigidTransform, rng: np.random.Generator) -> GraspCandidate:
+        """Fit, pose and filter one grasp ``pixel`` (crop coordinates) of an object."""
+        cfg = self.config
+        g = cfg.grasp
+        m, d, valid, k, z_med = crop.m, crop.d, crop.valid, crop.k, crop.z_med
+        cand.pixel = pixel + np.array(crop.box[:2], dtype=np.float64)
+
+        def reject(reason: RejectReason, detail: str) -> GraspCandidate:
+            cand.reason, cand.detail = reason, detail
+            return cand
 
         # The cup must fit on the mask at the grasp point's own depth; checked before
         # the plane fit because it is the most common rejection and cheap.
@@ -238,10 +279,6 @@ class GraspPipeline:
         cand.pose_base = cam_to_base @ cand.pose_camera
         p_base = cand.pose_base.translation
         cand.score = self._score(p_base, valid, d, k, cam_to_base)
-        if cfg.ranking.demote_occluded:
-            cand.occluded = is_occluded(mask, depth, (x0, y0, x1, y1),
-                                        step_m=cfg.ranking.occluder_step_m,
-                                        min_fraction=cfg.ranking.occluder_fraction)
 
         # The other filters, cheapest first; each rejection says what it measured.
         detail = check_workspace(p_base, cfg.workspace)
@@ -256,6 +293,10 @@ class GraspPipeline:
         detail = check_seal(depth, intrinsics, plane, position, cfg.suction)
         if detail:
             return reject(RejectReason.SEAL, detail)
+        if cfg.ranking.demote_occluded:  # only ranking needs it
+            cand.occluded = is_occluded(crop.mask, depth, crop.box,
+                                        step_m=cfg.ranking.occluder_step_m,
+                                        min_fraction=cfg.ranking.occluder_fraction)
         return cand
 
     def _score(self, p_base: np.ndarray, valid: np.ndarray, depth: np.ndarray,

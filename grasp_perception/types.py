@@ -123,6 +123,10 @@ class GraspCandidate:
         Pixels of the object's mask.
     occluded : bool
         Something seems to lie over the object; such candidates rank last.
+    attempt : int
+        Which of the object's grasp points this is: 0 the skeleton (or hole) point,
+        higher a fallback point tried after the earlier ones failed the seal or
+        tilt check (``grasp.max_attempts``).
 
     """
 
@@ -137,6 +141,7 @@ class GraspCandidate:
     detail: str = ''
     mask_area_px: int = 0
     occluded: bool = False
+    attempt: int = 0
 
     @property
     def accepted(self) -> bool:
@@ -146,7 +151,8 @@ class GraspCandidate:
         """JSON-ready dict; ``target`` 'base' or 'camera' chooses the pose frame."""
         out = {'instance': int(self.instance),
                'pixel': [float(self.pixel[0]), float(self.pixel[1])],
-               'score': float(self.score) if np.isfinite(self.score) else None}
+               'score': float(self.score) if np.isfinite(self.score) else None,
+               'attempt': int(self.attempt)}
         if self.reason is not None:
             out['reason'] = self.reason.value
             out['detail'] = self.detail

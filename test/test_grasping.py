@@ -3,9 +3,9 @@ import cv2
 from grasp_perception.camera import backproject_depth, CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, SuctionConfig, WorkspaceConfig
 from grasp_perception.grasping.filters import (
-    approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace)
+    approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace, is_occluded)
 from grasp_perception.grasping.grasp_point import (
-    edge_clearance, fill_small_holes, mask_centroid, skeleton_grasp_point)
+    edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid, skeleton_grasp_point)
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
@@ -377,3 +377,47 @@ def test_rigid_transform_round_trip():
     np.testing.assert_allclose(t.quaternion, q / np.linalg.norm(q), atol=1e-12)
     pts = np.random.default_rng(0).normal(size=(5, 3))
     np.testing.assert_allclose(t.inverse().apply(t.apply(pts)), pts, atol=1e-12)
+
+
+def test_fallback_grasp_pixels_are_interior_spaced_and_nearest_first():
+    region = np.zeros((80, 180), bool)
+    region[10:70, 10:170] = True  # 60 x 160 px
+    centre = np.array([89.5, 39.5])
+    pts = fallback_grasp_pixels(region, centroid=centre, tried=centre, min_clearance_px=12.0,
+                                spacing_px=20.0, count=4)
+    assert pts.shape == (4, 2)
+    clearance = cv2.distanceTransform(np.pad(region, 1).astype(np.uint8), cv2.DIST_L2, 5)
+    for u, v in pts.astype(int):
+        assert clearance[v + 1, u + 1] >= 12.0
+    every = np.vstack([centre, pts])
+    gaps = np.linalg.norm(every[:, None] - every[None], axis=2)
+    assert gaps[np.triu_indices(len(every), 1)].min() >= 20.0
+    dist = np.linalg.norm(pts - centre, axis=1)
+    assert np.all(np.diff(dist) >= 0)
+    # Nothing fits a thin strip; bad spacing is named.
+    strip = np.zeros((80, 180), bool)
+    strip[38:42] = True
+    assert fallback_grasp_pixels(strip, centroid=centre, tried=centre, min_clearance_px=12.0,
+                                 spacing_px=20.0, count=4).shape == (0, 2)
+    with pytest.raises(ValueError, match='spacing_px'):
+        fallback_grasp_pixels(region, centroid=centre, tried=centre, min_clearance_px=1.0,
+                              spacing_px=0.0, count=2)
+
+
+@pytest.mark.parametrize('occluder', [True, False])
+def test_occlusion_is_seen_through_edge_dropouts(occluder):
+    # An object at 0.70 m whose right side disappears under a bar at 0.65 m (or,
+    # without the bar, ends at the 0.80 m floor); 80% of the pixels around the
+    # mask have no depth, as along real depth edges.
+    rng = np.random.default_rng(3)
+    depth = np.full((100, 100), 0.80, np.float32)
+    mask = np.zeros((100, 100), bool)
+    mask[20:80, 20:60] = True
+    depth[mask] = 0.70
+    if occluder:
+        depth[15:85, 60:85] = 0.65
+    ring = (cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)) > 0) & ~mask
+    drop = ring & (rng.random(ring.shape) < 0.8)
+    depth[drop] = np.nan
+    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=0.008,
+                       min_fraction=0.12) is occluder

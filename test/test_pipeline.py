@@ -122,6 +122,25 @@ def test_invalid_inputs_raise_value_errors_naming_them():
             np.zeros((1, 10, 10), bool)))
 
 
+def test_grasp_on_a_step_falls_back_to_a_point_that_seals():
+    # Two boxes 4 cm apart in height under one mask (an under-segmentation): the
+    # skeleton point lies on the step, where no cup seals.
+    rgb, depth, labels = box_scene([(-0.10, 0.0, -0.05, 0.05, 0.10),
+                                    (0.0, 0.10, -0.05, 0.05, 0.06)])
+    seg = Segmentation.from_masks((labels > 0)[None])
+    single = GraspPipeline(PipelineConfig().replace({'grasp.max_attempts': 1}))
+    result = single.process(rgb, depth, K, segmentation=seg)
+    assert not result.accepted and result.rejected[0].reason is RejectReason.SEAL
+    result = GraspPipeline(PipelineConfig()).process(rgb, depth, K, segmentation=seg)
+    best = result.best
+    assert best is not None and best.attempt > 0
+    x, _, z = best.pose_base.translation
+    # On one of the two tops, a cup radius clear of the step, pointing down.
+    assert (z == pytest.approx(0.10, abs=0.003) and x < -0.01) or (
+        z == pytest.approx(0.06, abs=0.003) and x > 0.01)
+    np.testing.assert_allclose(best.pose_base.rotation[:, 2], [0, 0, -1], atol=0.02)
+
+
 def test_occluded_object_is_ranked_after_a_lower_free_one():
     # Box 1 is the highest object but a thin bar lies across its edge 3 cm above it.
     rgb, depth, labels = box_scene([(-0.15, -0.03, -0.05, 0.05, 0.10),

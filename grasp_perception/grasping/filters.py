@@ -137,6 +137,8 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
 
     A 2-pixel ring around the mask is compared with the nearest mask depth within
     2 pixels; ring pixels more than ``step_m`` nearer the camera are occluders.
+    Only ring pixels with depth on both sides vote: sensors lose depth along
+    edges, and counting those pixels as free hid most occluders.
 
     Parameters
     ----------
@@ -149,7 +151,7 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     step_m
         Depth step (m) that counts as lying over the object.
     min_fraction
-        Share of the ring that must be occluders.
+        Share of the voting ring pixels that must be occluders.
 
     """
     h, w = mask.shape
@@ -159,12 +161,11 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     d = depth[y0:y1, x0:x1]
     kernel = np.ones((5, 5), np.uint8)
     ring = (cv2.dilate(m.view(np.uint8), kernel) > 0) & ~m
-    n_ring = int(np.count_nonzero(ring))
-    if n_ring == 0:
-        return False
     inside = np.where(m & np.isfinite(d), d, np.inf).astype(np.float32)
     nearest_inside = cv2.erode(inside, kernel)  # min filter: nearest object depth
-    # Ring pixels next to mask pixels without depth have nothing to compare with.
-    with np.errstate(invalid='ignore'):
-        over = ring & np.isfinite(nearest_inside) & (d < nearest_inside - step_m)
-    return np.count_nonzero(over) > min_fraction * n_ring
+    voting = ring & np.isfinite(nearest_inside) & np.isfinite(d)
+    n_voting = int(np.count_nonzero(voting))
+    if n_voting == 0:
+        return False
+    over = voting & (d < nearest_inside - step_m)
+    return bool(np.count_nonzero(over) > min_fraction * n_voting)

@@ -154,6 +154,58 @@ def fill_small_holes(region: np.ndarray, *, max_area_px: int) -> np.ndarray:
     return region | small[labels]
 
 
+def fallback_grasp_pixels(region: np.ndarray, *, centroid: np.ndarray, tried: np.ndarray,
+                          min_clearance_px: float, spacing_px: float,
+                          count: int) -> np.ndarray:
+    """
+    Further grasp pixels of a region, for when the first one fails.
+
+    Pixels at least ``min_clearance_px`` from the region's boundary, each at least
+    ``spacing_px`` from ``tried`` and from each other, nearest ``centroid`` first:
+    a cup that straddles a crease or a step at the first point is tried next on
+    the faces around it.
+
+    Parameters
+    ----------
+    region : (H, W) bool
+        Where a grasp may land (mask and valid depth).
+    centroid : (2,) float
+        ``(u, v)`` the pixels are ordered by distance to.
+    tried : (2,) float
+        ``(u, v)`` of the grasp that failed.
+    min_clearance_px : float
+        Distance from the region's boundary, pixels (the cup radius and margin).
+    spacing_px : float
+        Least distance between pixels, > 0 (a cup diameter).
+    count : int
+        Most pixels returned.
+
+    Returns
+    -------
+    (N, 2) float64 ``(u, v)``, N <= ``count``, nearest ``centroid`` first.
+
+    """
+    region = _check_mask(region)
+    if spacing_px <= 0:
+        raise ValueError(f'spacing_px must be > 0, got {spacing_px}')
+    if count < 1 or not region.any():
+        return np.empty((0, 2))
+    clearance = cv2.distanceTransform(np.pad(region, 1).astype(np.uint8), cv2.DIST_L2,
+                                      cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    # Points a cup apart need no finer grid than half that spacing.
+    step = max(1, int(spacing_px // 2))
+    gv, gu = np.nonzero(clearance[::step, ::step] >= min_clearance_px)
+    pts = np.stack([gu * step, gv * step], axis=1).astype(np.float64)
+    pts = pts[np.argsort(np.sum((pts - np.asarray(centroid)) ** 2, axis=1), kind='stable')]
+    chosen = [np.asarray(tried, dtype=np.float64)]
+    for p in pts:
+        if min(np.sum((p - q) ** 2) for q in chosen) >= spacing_px ** 2:
+            chosen.append(p)
+            if len(chosen) > count:
+                break
+    return np.array(chosen[1:]).reshape(-1, 2)
+
+
 def edge_clearance(mask: np.ndarray, pixel: np.ndarray) -> float:
     """Distance in pixels from ``pixel`` ``(u, v)`` to the nearest pixel outside ``mask``."""
     mask = _check_mask(mask)

@@ -160,12 +160,20 @@ def lstsq_plane(points: np.ndarray, *, viewpoint: np.ndarray | None = None) -> P
     if s[1] < 1e-9:
         raise ValueError('points are collinear: no plane')
     normal = _orient(vt[2], centre, viewpoint)
-    mad = _median(np.abs((points - centre) @ normal))
+    mad = median(np.abs((points - centre) @ normal))
     return PlaneFit(normal, centre, mad)
 
 
-def _median(x: np.ndarray) -> float:
-    """Median of a 1-D finite float array: np.median's value without its overhead."""
+def median(x: np.ndarray) -> float:
+    """
+    Median of a 1-D finite float array: np.median's value without its overhead.
+
+    Parameters
+    ----------
+    x
+        (N,) float, N >= 1, no NaN
+
+    """
     n = len(x)
     k = n // 2
     if n % 2:
@@ -292,12 +300,12 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
     np.divide(nrm[:2, good], -nz[good], out=slopes[:2])
     a, b = _spatial_median(slopes)
     normal_local = np.array([-a, -b, 1.0])
-    c = _median(q[2] - a * q[0] - b * q[1])
+    c = median(q[2] - a * q[0] - b * q[1])
     point = centre + c * rot[2]
     normal = _orient(rot.T @ normal_local, point, viewpoint)
     if refine:
         normal, point = _refine_on_inliers(points, normal, point, viewpoint)
-    mad = _median(np.abs((points - point) @ normal))
+    mad = median(np.abs((points - point) @ normal))
     return PlaneFit(normal, point, mad)
 
 
@@ -310,7 +318,7 @@ def _refine_on_inliers(points: np.ndarray, normal: np.ndarray, point: np.ndarray
     efficient than least squares; refitting its inliers recovers the efficiency.
     """
     r = np.abs((points - point) @ normal)
-    sigma = 1.4826 * _median(r)
+    sigma = 1.4826 * median(r)
     inliers = points[r <= max(2.5 * sigma, 1e-5)]
     if len(inliers) < max(3, len(points) // 3):
         return normal, point
