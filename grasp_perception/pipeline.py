@@ -5,7 +5,9 @@ Per object (second paper, II-A): mask centroid projected onto the skeleton of
 (mask AND valid depth), or the point halfway between two holes (first paper);
 back-projection of the object's depth, voxel downsampling, the K nearest points
 to the grasp point, a Theil-Sen plane giving the approach normal; then the pose,
-the filters, and ranking by height in the base frame.
+the filters (when the seal or tilt check fails, up to ``grasp.max_attempts`` - 1
+further interior points of the object are tried), and ranking by height in the
+base frame, objects something seems to lie on last.
 """
 from __future__ import annotations
 
