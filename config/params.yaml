@@ -23,7 +23,7 @@
         # Half window of the box filter behind the surface normals, and the spacing of normal-crease tests (full-resolution pixels). Range [1, 30].
         normal_radius_px: 4
         # Edge-free fragments smaller than this are grown over, not kept (pixels). Range [1, 100000].
-        min_seed_px: 30
+        min_seed_px: 60
         # Regions grow this far over edges and invalid depth (pixels). Range [0, 50].
         grow_px: 6
         # Points within this of the bin footprint (the floor rectangle) are bin (m); 0 keeps only the floor as background. Range [0.0, 0.1].
@@ -38,6 +38,8 @@
         merge_convex_deg: 55.0
         # Regions of different colour are still merged when their shared boundary is more than this share of the smaller outline (labels, tape). Range [0.0, 1.0].
         merge_enclosed: 0.4
+        # Flat regions of one plane and colour that a part lying across them separates are joined into one object when their boxes are at most this far apart; 0 disables (pixels). Range [0, 1000].
+        bridge_max_gap_px: 50
       maskrcnn:
         # Path of the Mask R-CNN weights (state_dict or safetensors).
         weights: ""

@@ -55,7 +55,7 @@ class DepthSegmenterConfig:
         4, 'Half window of the box filter behind the surface normals, and the spacing of '
         'normal-crease tests (full-resolution pixels).', min=1, max=30)
     min_seed_px: int = param(
-        30, 'Edge-free fragments smaller than this are grown over, not kept (pixels).',
+        60, 'Edge-free fragments smaller than this are grown over, not kept (pixels).',
         min=1, max=100000)
     grow_px: int = param(
         6, 'Regions grow this far over edges and invalid depth (pixels).', min=0, max=50)
@@ -77,6 +77,10 @@ class DepthSegmenterConfig:
     merge_enclosed: float = param(
         0.4, 'Regions of different colour are still merged when their shared boundary is '
         'more than this share of the smaller outline (labels, tape).', min=0.0, max=1.0)
+    bridge_max_gap_px: int = param(
+        50, 'Flat regions of one plane and colour that a part lying across them separates '
+        'are joined into one object when their boxes are at most this far apart; 0 '
+        'disables (pixels).', min=0, max=1000)
 
 
 @dataclass(frozen=True)

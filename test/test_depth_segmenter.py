@@ -1,6 +1,8 @@
 """Known-answer tests of the weight-free depth segmenter."""
 from __future__ import annotations
 
+import dataclasses
+
 from grasp_perception.camera import CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, DepthSegmenterConfig
 from grasp_perception.segmentation._depth_geometry import cell_floor_plane, refine_floor_plane
@@ -77,6 +79,71 @@ def _box(center, size, *, tilt=0.0, yaw=0.0, color=(0.8, 0.3, 0.2)) -> dict:
     return {'center': center, 'size': size, 'R': r, 'color': color}
 
 
+def render_parts(parts: list[dict], *, camera_height: float = 0.8, noise: float = 0.0,
+                 rng=None, steps: int = 16):
+    """
+    Ray-march flat parts (vertical extrusions) on a floor (z = 0) seen from straight above.
+
+    Each part is ``{'inside': f(x, y) -> bool, 'z0': bottom, 'height': thickness,
+    'color': (r, g, b)}`` in the base frame (m); ``inside`` is its footprint. Parts are
+    stacked by their ``z0``. Returns ``rgb, depth, ids`` as :func:`render_boxes` does.
+    """
+    rng = np.random.default_rng(rng)
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    # Base-frame ray directions per metre of depth (camera +Y = base -Y).
+    dx, dy = (u - K.cx) / K.fx, -(v - K.cy) / K.fy
+    depth = np.full(u.shape, camera_height)
+    ids = np.zeros(u.shape, np.int32)
+    top = np.ones(u.shape, bool)
+    for i, part in enumerate(parts, start=1):
+        z0 = part.get('z0', 0.0)
+        hit = np.zeros(u.shape, bool)
+        # From the top face down the side walls: the first height inside the footprint.
+        for k, zk in enumerate(np.linspace(z0 + part['height'], z0, steps)):
+            t = camera_height - zk
+            new = part['inside'](dx * t, dy * t) & ~hit & (t < depth)
+            depth[new] = t
+            ids[new] = i
+            top[new] = k == 0
+            hit |= new
+    colors = np.array([(0.55, 0.55, 0.5)] + [p.get('color', (0.8, 0.3, 0.2)) for p in parts])
+    shade = np.where(top, 1.0, 0.7)
+    rgb = (np.clip(colors[ids] * shade[..., None], 0, 1) * 255).astype(np.uint8)
+    depth = depth.astype(np.float32)
+    if noise > 0:
+        depth += (rng.normal(0.0, 1.0, depth.shape) * noise * depth ** 2).astype(np.float32)
+    return rgb, depth, ids
+
+
+def _rect(cx: float, cy: float, lx: float, ly: float, yaw: float = 0.0):
+    """Footprint of an ``lx`` x ``ly`` rectangle centred at (cx, cy), turned ``yaw`` deg."""
+    c, s = np.cos(np.deg2rad(yaw)), np.sin(np.deg2rad(yaw))
+
+    def inside(x, y):
+        du, dv = x - cx, y - cy
+        return (np.abs(du * c + dv * s) <= lx / 2) & (np.abs(-du * s + dv * c) <= ly / 2)
+    return inside
+
+
+def _annulus(cx: float, cy: float, r_in: float, r_out: float):
+    """Footprint of a ring."""
+    def inside(x, y):
+        r2 = (x - cx) ** 2 + (y - cy) ** 2
+        return (r2 >= r_in ** 2) & (r2 <= r_out ** 2)
+    return inside
+
+
+def _union(*footprints):
+    """Footprint of the union of footprints."""
+    return lambda x, y: np.logical_or.reduce([f(x, y) for f in footprints])
+
+
+RING = _annulus(0.01, 0.0, 0.030, 0.046)
+L_BRACKET = _union(_rect(0.0, 0.0, 0.10, 0.018, 30), _rect(-0.04, -0.025, 0.016, 0.06, 30))
+U_SHAPE = _union(_rect(0.0, -0.03, 0.09, 0.016), _rect(-0.037, 0.0, 0.016, 0.076),
+                 _rect(0.037, 0.0, 0.016, 0.076))
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
@@ -137,15 +204,32 @@ def test_touching_boxes_same_height_different_tilt(segmenter):
     assert min(ious) > 0.8, ious
 
 
-def test_touching_boxes_same_height_different_colour(segmenter):
-    """Colour separates touching boxes of the same height and tilt."""
-    boxes = [_box((-0.04, 0.0, 0.03), (0.08, 0.10, 0.06), color=(0.85, 0.2, 0.2)),
-             _box((0.04, 0.0, 0.03), (0.08, 0.10, 0.06), color=(0.2, 0.3, 0.85))]
+@pytest.mark.parametrize('colors', [((0.85, 0.2, 0.2), (0.2, 0.3, 0.85)),
+                                    ((0.7, 0.6, 0.2), (0.7, 0.6, 0.2))],
+                         ids=['different_colour', 'same_colour'])
+def test_boxes_of_one_height_a_small_gap_apart(segmenter, colors):
+    """A 3 mm gap (2 px) between boxes of one height and tilt separates them."""
+    gap = 0.003
+    boxes = [_box((-0.04 - gap / 2, 0.0, 0.03), (0.08, 0.10, 0.06), color=colors[0]),
+             _box((0.04 + gap / 2, 0.0, 0.03), (0.08, 0.10, 0.06), color=colors[1])]
     rgb, depth, ids = render_boxes(boxes, noise=0.0015, rng=4)
-    seg = segmenter.segment(rgb, depth, K)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
     ious = _match(seg, ids)
     assert len(seg) == 2, ious
-    assert min(ious) > 0.8, ious
+    assert min(ious) > 0.85, ious
+
+
+@pytest.mark.parametrize('offset_px', [0, 50], ids=['centred', 'at_the_edge'])
+def test_label_on_box_stays_one_object(segmenter, offset_px):
+    """A printed label of another colour on a box top (one plane, no step) is no object."""
+    rgb, depth, ids = render_boxes([_box((0.0, 0.0, 0.04), (0.12, 0.09, 0.08),
+                                         color=(0.6, 0.45, 0.25))], noise=0.0015, rng=13)
+    v, u = np.mgrid[0:K.height, 0:K.width]
+    label = (ids == 1) & (np.abs(u - 320 - offset_px) < 30) & (np.abs(v - 240) < 22)
+    rgb[label] = (235, 235, 235)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 1 and ious[0] > 0.9, (len(seg), ious)
 
 
 def test_box_faces_stay_one_object(segmenter):
@@ -339,3 +423,68 @@ def test_tape_across_box_stays_one_object(segmenter):
     seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
     ious = _match(seg, ids)
     assert len(seg) == 1 and ious[0] > 0.85, (len(seg), ious)
+
+
+@pytest.mark.parametrize('footprint, thickness', [(RING, 0.012), (L_BRACKET, 0.010),
+                                                  (U_SHAPE, 0.014)],
+                         ids=['ring', 'l_bracket', 'u_shape'])
+def test_non_convex_parts_stay_one_object(segmenter, footprint, thickness):
+    """A ring, an L-bracket and a U-shape (mask centroid off the part) give one mask each."""
+    rgb, depth, ids = render_parts([{'inside': footprint, 'height': thickness,
+                                     'color': (0.5, 0.5, 0.55)}], noise=0.0015, rng=14)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 1 and ious[0] > 0.85, (len(seg), ious)
+
+
+@pytest.mark.parametrize('base, part, color', [
+    ((0.14, 0.12, 0.04, 15.0), RING, (0.3, 0.5, 0.7)),
+    ((0.15, 0.12, 0.05, -10.0), L_BRACKET, (0.6, 0.45, 0.25)),
+    ((0.14, 0.11, 0.008, 15.0), U_SHAPE, (0.45, 0.45, 0.47)),
+], ids=['ring_on_box', 'l_bracket_on_box', 'u_shape_on_grey_plate'])
+def test_thin_part_lying_on_another_stays_whole(segmenter, base, part, color):
+    """A 10-12 mm part on a box or plate is one mask, and the part under it another."""
+    lx, ly, h, yaw = base
+    parts = [{'inside': _rect(0.0, 0.0, lx, ly, yaw), 'height': h, 'color': color},
+             {'inside': part, 'z0': h, 'height': 0.011, 'color': (0.6, 0.6, 0.62)}]
+    for rng in (1, 2):
+        rgb, depth, ids = render_parts(parts, noise=0.0015, rng=rng)
+        seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+        ious = _match(seg, ids)
+        assert len(seg) == 2 and min(ious) > 0.8, (rng, len(seg), ious)
+
+
+def test_plate_split_by_a_bar_across_it_is_one_object(segmenter):
+    """Both visible halves of a plate under a bar lying across it form one mask."""
+    plate = {'inside': _rect(0.0, 0.0, 0.12, 0.08, 10), 'height': 0.010,
+             'color': (0.25, 0.45, 0.7)}
+    bar = {'inside': _rect(0.0, 0.0, 0.02, 0.16, -5), 'z0': 0.010, 'height': 0.025,
+           'color': (0.8, 0.7, 0.2)}
+    rgb, depth, ids = render_parts([plate, bar], noise=0.0015, rng=15)
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 2 and min(ious) > 0.9, (len(seg), ious)
+    # Without the bridge the plate comes out in two halves.
+    halves = DepthSegmenter(dataclasses.replace(DepthSegmenterConfig(), bridge_max_gap_px=0))
+    seg = halves.segment(rgb, depth, K, cell=_default_cell())
+    assert len(seg) == 3
+
+
+def test_stereo_shadow_goes_to_the_surface_below(segmenter):
+    """Invalid depth left of a raised box, on the plate below it, is the plate's."""
+    plate = {'inside': _rect(0.0, 0.0, 0.16, 0.10), 'height': 0.01, 'color': (0.2, 0.35, 0.8)}
+    box = {'inside': _rect(0.02, 0.0, 0.05, 0.05), 'z0': 0.01, 'height': 0.06,
+           'color': (0.85, 0.3, 0.2)}
+    rgb, depth, ids = render_parts([plate, box], noise=0.0015, rng=16)
+    # The band a D435's left imager cannot see: 10 px left of the box, on the plate.
+    box_px = ids == 2
+    shadow = np.zeros_like(box_px)
+    for k in range(1, 11):
+        shadow[:, :-k] |= box_px[:, k:]
+    shadow &= ids == 1
+    depth[shadow] = np.nan
+    seg = segmenter.segment(rgb, depth, K, cell=_default_cell())
+    ious = _match(seg, ids)
+    assert len(seg) == 2 and min(ious) > 0.9, (len(seg), ious)
+    on_plate = max(seg.masks, key=lambda m: _iou(m, ids == 1))
+    assert (on_plate & shadow).sum() > 0.8 * shadow.sum()

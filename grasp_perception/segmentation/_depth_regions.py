@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from ._depth_geometry import Planes
 from ..config import DepthSegmenterConfig
@@ -35,10 +36,9 @@ def grow_labels(seeds: np.ndarray, domain: np.ndarray, *, max_distance: float) -
     return out
 
 
-def region_planes(labels: np.ndarray, points: Planes, usable: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def region_moments(labels: np.ndarray, points: Planes, usable: np.ndarray) -> np.ndarray:
     """
-    Least-squares plane of each region from its ``usable`` pixels.
+    Point moments of each region's ``usable`` pixels, to fit (and merge) region planes.
 
     Parameters
     ----------
@@ -51,27 +51,40 @@ def region_planes(labels: np.ndarray, points: Planes, usable: np.ndarray
 
     Returns
     -------
-    planes : (max_label + 1, 4) float64 ``[a, b, c, d]``, unit normal towards the camera;
-        zero rows for regions with fewer than 10 usable pixels
-    rms : (max_label + 1,) float64 rms distance (m) of the pixels to their plane, inf
-        where there is no plane
+    (max_label + 1, 10) float64: pixel count, sums of x, y, z and of xx, xy, xz, yy, yz,
+    zz. Moments add up when regions are merged.
 
     """
     m = int(labels.max()) + 1
     sel = usable & (labels > 0)
     lab = labels[sel]
-    xyz = np.stack([p[sel] for p in points], axis=1).astype(np.float64)
-    n = np.bincount(lab, minlength=m).astype(np.float64)
-    mean = np.stack([np.bincount(lab, weights=xyz[:, i], minlength=m) for i in range(3)],
-                    axis=1) / np.maximum(n, 1)[:, None]
-    d = xyz - mean[lab]
-    cov = np.zeros((m, 3, 3))
+    xyz = [p[sel].astype(np.float64) for p in points]
+    cols = [np.ones(len(lab))] + xyz + [xyz[i] * xyz[j] for i in range(3) for j in range(i, 3)]
+    return np.stack([np.bincount(lab, weights=c, minlength=m) for c in cols], axis=1)
+
+
+def moment_planes(moments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Least-squares planes of :func:`region_moments`.
+
+    Returns
+    -------
+    planes : (M, 4) float64 ``[a, b, c, d]``, unit normal towards the camera; zero rows
+        for regions with fewer than 10 pixels
+    rms : (M,) float64 rms distance (m) of the pixels to their plane, inf where there is
+        no plane
+
+    """
+    n = moments[:, 0]
+    k = np.maximum(n, 1.0)
+    mean = moments[:, 1:4] / k[:, None]
+    second = np.zeros((len(n), 3, 3))
+    c = 4
     for i in range(3):
         for j in range(i, 3):
-            cov[:, i, j] = cov[:, j, i] = np.bincount(lab, weights=d[:, i] * d[:, j],
-                                                      minlength=m)
-    cov /= np.maximum(n, 1)[:, None, None]
-    w, v = np.linalg.eigh(cov)
+            second[:, i, j] = second[:, j, i] = moments[:, c] / k - mean[:, i] * mean[:, j]
+            c += 1
+    w, v = np.linalg.eigh(second)
     normal = v[:, :, 0]
     # Towards the camera: n . centroid < 0.
     normal[np.einsum('ij,ij->i', normal, mean) > 0] *= -1
@@ -83,6 +96,12 @@ def region_planes(labels: np.ndarray, points: Planes, usable: np.ndarray
     return planes, rms
 
 
+def region_planes(labels: np.ndarray, points: Planes, usable: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares plane and rms of each region (see :func:`moment_planes`)."""
+    return moment_planes(region_moments(labels, points, usable))
+
+
 def _pairs(offset: int):
     """Index pairs ``(axis, a, b)`` of pixels ``offset`` apart along rows and columns."""
     s = offset
@@ -90,31 +109,86 @@ def _pairs(offset: int):
     yield 0, (slice(None, -s), slice(None)), (slice(s, None), slice(None))
 
 
+#: Summed features of the boundary statistics (see :func:`pair_statistics`).
+_SUMS = ('count', 'near', 'step', 'concave', 'dot', 'chroma', 'coplanar', 'lo_near', 'hi_near')
+
+
 def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: Planes,
                     normals: Planes, rgb: np.ndarray, *, offset: int,
-                    planes: np.ndarray | None = None, plane_tol: float = 0.006) -> dict:
+                    planes: np.ndarray | None = None, plane_tol: float = 0.006,
+                    near_offset: int = 2, step_tol: float = 0.004) -> dict:
     """
-    Statistics of the boundaries between neighbouring regions.
+    Sum the statistics of the boundaries between neighbouring regions.
 
     Pixel pairs ``offset`` px apart with different non-zero labels are sampled along rows
-    and columns. Returns a dict of (P,) arrays over region pairs: ``a``, ``b`` (labels,
-    a < b), ``count`` (pixel pairs), ``step`` (share of pairs across a depth-step edge),
-    ``concave`` (share of concave pairs), ``dot`` (mean normal dot product) and
-    ``chroma`` (mean rgb-chromaticity distance) and, with ``planes`` ((max_label + 1, 4)
-    region planes), ``coplanar`` (share of pairs whose points lie within ``plane_tol``
-    per metre of range of the other region's plane); ``perimeter`` (max_label + 1,)
-    counts each region's boundary pairs (with any other label, background included).
+    and columns (far enough for the normals to be off the edge between them), and pairs
+    ``near_offset`` px apart for the depth steps and the outline lengths (close, so that
+    across a narrow part no pair spans the part's own side edges). Returns a dict of
+    (P,) arrays over region pairs: ``a``, ``b`` (labels, a < b), ``count`` (far pairs),
+    ``near`` (near pairs), and the sums over the far pairs of ``concave`` (concave
+    pairs), ``dot`` (normal dot product), ``chroma`` (rgb-chromaticity distance) and,
+    with ``planes`` ((max_label + 1, 4) region planes), ``coplanar`` (pairs whose points
+    lie within ``plane_tol`` per metre of range of the other region's plane); ``step``
+    sums the near pairs across a depth-step edge, ``lo_near`` and ``hi_near`` those where
+    the pixel of label ``a`` (``b``) is nearer than the other by more than ``step_tol``
+    per metre of range. ``perimeter`` (max_label + 1,) counts
+    each region's near boundary pairs (with any other label, background included).
     """
-    # A pair straddles a step edge when the cumulative step count changes between them.
-    cum = {1: np.cumsum(steps, axis=1, dtype=np.int32),
-           0: np.cumsum(steps, axis=0, dtype=np.int32)}
+    m = int(labels.max()) + 1
+    h, w = labels.shape
     rgbf = rgb.astype(np.float32) + 1.0
     # Chromaticity is blind to the shading that differs between faces of one object.
     chrom = rgbf / rgbf.sum(axis=2, keepdims=True)
-    codes, feats = [], []
-    m = int(labels.max()) + 1
-    perimeter = np.zeros(m)
+    chrom = [np.ascontiguousarray(chrom[..., i]).ravel() for i in range(3)]
+    flat_labels = labels.ravel()
+    pts = [p.ravel() for p in points]
+    nrm = [n.ravel() for n in normals]
+    cols: dict[str, list] = {k: [] for k in _SUMS}
+    codes = []
+
+    def add(la, lb, **values):
+        codes.append(np.minimum(la, lb).astype(np.int64) * m + np.maximum(la, lb))
+        zero = np.zeros(len(la))
+        for k in _SUMS:
+            cols[k].append(values.get(k, zero))
+
+    unlabelled = labels == 0
     for axis, ia, ib in _pairs(max(int(offset), 1)):
+        la = labels[ia]
+        lb = labels[ib]
+        # Far pairs must not jump over a background gap between the regions.
+        gap = np.cumsum(unlabelled, axis=axis, dtype=np.int32)
+        sel = (la != lb) & (la > 0) & (lb > 0) & (gap[ib] == gap[ia])
+        if not sel.any():
+            continue
+        # Flat indices of both pixels of each pair: gathers from contiguous arrays.
+        ys, xs = np.nonzero(sel)
+        i = ys * w + xs
+        j = i + (offset if axis == 1 else offset * w)
+        la, lb = flat_labels[i], flat_labels[j]
+        pa = [p[i] for p in pts]
+        pb = [p[j] for p in pts]
+        na = [n[i] for n in nrm]
+        nb = [n[j] for n in nrm]
+        d = [y - x for x, y in zip(pa, pb)]
+        dn = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) + 1e-9
+        # (n_a - n_b) . (p_a - p_b) < 0 is a concave crease (a valley between two parts).
+        conv = -sum((x - y) * e for x, y, e in zip(na, nb, d)) / dn
+        ndot = na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2]
+        dc = [c[i] - c[j] for c in chrom]
+        chroma = np.sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2])
+        copl = np.zeros(len(la))
+        if planes is not None:
+            qa = planes[lb]
+            qb = planes[la]
+            ra = np.abs(pa[0] * qa[:, 0] + pa[1] * qa[:, 1] + pa[2] * qa[:, 2] + qa[:, 3])
+            rb = np.abs(pb[0] * qb[:, 0] + pb[1] * qb[:, 1] + pb[2] * qb[:, 2] + qb[:, 3])
+            copl = np.maximum(ra, rb) < plane_tol * pa[2]
+        add(la, lb, count=np.ones(len(la)), concave=conv < -0.2, dot=ndot, chroma=chroma,
+            coplanar=copl)
+    perimeter = np.zeros(m)
+    s = max(int(near_offset), 1)
+    for axis, ia, ib in _pairs(s):
         la = labels[ia]
         lb = labels[ib]
         diff = la != lb
@@ -122,83 +196,182 @@ def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: Planes,
         sel = diff & (la > 0) & (lb > 0)
         if not sel.any():
             continue
-        pa = [p[ia][sel] for p in points]
-        pb = [p[ib][sel] for p in points]
-        na = [n[ia][sel] for n in normals]
-        nb = [n[ib][sel] for n in normals]
-        d = [y - x for x, y in zip(pa, pb)]
-        dn = np.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2) + 1e-9
-        step = (cum[axis][ib][sel] - cum[axis][ia][sel]) > 0
-        # (n_a - n_b) . (p_a - p_b) < 0 is a concave crease (a valley between two parts).
-        conv = -sum((x - y) * e for x, y, e in zip(na, nb, d)) / dn
-        ndot = na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2]
-        chroma = np.linalg.norm(chrom[ia][sel] - chrom[ib][sel], axis=1)
-        a = np.minimum(la[sel], lb[sel])
-        b = np.maximum(la[sel], lb[sel])
-        codes.append(a.astype(np.int64) * m + b)
-        if planes is not None:
-            qa = planes[lb[sel]]
-            qb = planes[la[sel]]
-            ra = np.abs(pa[0] * qa[:, 0] + pa[1] * qa[:, 1] + pa[2] * qa[:, 2] + qa[:, 3])
-            rb = np.abs(pb[0] * qb[:, 0] + pb[1] * qb[:, 1] + pb[2] * qb[:, 2] + qb[:, 3])
-            copl = np.maximum(ra, rb) < plane_tol * pa[2]
-        else:
-            copl = np.zeros(len(a), bool)
-        feats.append(np.stack([step, conv < -0.2, ndot, chroma, copl], axis=1))
+        # A pair straddles a step edge when the step count changes between them.
+        cum = np.cumsum(steps, axis=axis, dtype=np.int32).ravel()
+        ys, xs = np.nonzero(sel)
+        i = ys * w + xs
+        j = i + (s if axis == 1 else s * w)
+        la, lb = flat_labels[i], flat_labels[j]
+        za, zb = pts[2][i], pts[2][j]
+        a_near = za < zb * (1.0 - step_tol)
+        b_near = zb < za * (1.0 - step_tol)
+        swap = la > lb
+        add(la, lb, near=np.ones(len(la)), step=cum[j] > cum[i],
+            lo_near=np.where(swap, b_near, a_near), hi_near=np.where(swap, a_near, b_near))
     if not codes:
-        z = np.zeros(0)
-        return {'a': z.astype(int), 'b': z.astype(int), 'count': z, 'step': z,
-                'concave': z, 'dot': z, 'chroma': z, 'coplanar': z, 'perimeter': perimeter}
+        e = np.zeros(0)
+        return {'a': e.astype(int), 'b': e.astype(int), **{k: e for k in _SUMS},
+                'perimeter': perimeter}
     uniq, inv = np.unique(np.concatenate(codes), return_inverse=True)
-    f = np.concatenate(feats)
-    count = np.bincount(inv).astype(np.float64)
+    out = {'a': (uniq // m).astype(int), 'b': (uniq % m).astype(int),
+           'perimeter': perimeter}
+    for k in _SUMS:
+        out[k] = np.bincount(inv, weights=np.concatenate(cols[k]), minlength=len(uniq))
+    return out
 
-    def mean(x: np.ndarray) -> np.ndarray:
-        return np.bincount(inv, weights=x) / count
 
-    return {'a': (uniq // m).astype(int), 'b': (uniq % m).astype(int), 'count': count,
-            'step': mean(f[:, 0]), 'concave': mean(f[:, 1]), 'dot': mean(f[:, 2]),
-            'chroma': mean(f[:, 3]), 'coplanar': mean(f[:, 4]), 'perimeter': perimeter}
+def _relabel_stats(stats: dict, root: np.ndarray) -> dict:
+    """Statistics of the merged regions (``root`` maps old labels to new ones)."""
+    a, b = root[stats['a']], root[stats['b']]
+    m = int(root.max()) + 1
+    inner = a == b
+    per = np.bincount(root, weights=stats['perimeter'], minlength=m)
+    # A boundary inside a merged region was counted on both of its sides.
+    per -= 2.0 * np.bincount(a[inner], weights=stats['near'][inner], minlength=m)
+    keep = ~inner
+    code = np.minimum(a[keep], b[keep]).astype(np.int64) * m + np.maximum(a[keep], b[keep])
+    uniq, inv = np.unique(code, return_inverse=True)
+    out = {'a': (uniq // m).astype(int), 'b': (uniq % m).astype(int),
+           'perimeter': np.maximum(per, 0.0)}
+    swap = a[keep] > b[keep]
+    values = {k: stats[k][keep] for k in _SUMS}
+    values['lo_near'], values['hi_near'] = (np.where(swap, values['hi_near'], values['lo_near']),
+                                            np.where(swap, values['lo_near'], values['hi_near']))
+    for k in _SUMS:
+        out[k] = np.bincount(inv, weights=values[k], minlength=len(uniq))
+    return out
 
 
 def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
-                  planes: np.ndarray | None = None, flat: np.ndarray | None = None,
-                  chroma: np.ndarray | None = None) -> np.ndarray:
+                  moments: np.ndarray, chroma: np.ndarray, max_rounds: int = 4,
+                  bridge_gap_px: float = 0.0) -> np.ndarray:
     """
     Merge neighbouring regions whose boundary shows no object separation.
 
     Two regions are merged when the boundary between them is long enough, most of it has
     no depth step, it is not concave, and it is either no real crease (a split by noise)
     or a sharp convex one (two faces of one object); the colour across it must be similar
-    unless the boundary is most of one region's outline (a label or a stripe of tape).
-    With region ``planes`` and ``flat`` ((max_label + 1,) bool, planar regions), two flat
-    regions on one plane also count as no crease, whatever the normals at the boundary
-    (smeared next to colour edges and invalid bands) say. With ``chroma``
-    ((max_label + 1, 3) mean rgb chromaticity per region), a stripe of another colour
-    (packing tape) is merged with the two same-coloured regions it separates.
+    unless the boundary is most of one region's outline (a label) or the region is a
+    stripe between two regions of one colour (packing tape). Two flat upward-facing
+    regions on one plane (``moments``, see :func:`region_moments`) without a depth step
+    between them are one surface whatever their colours and whatever the normals at the
+    boundary (smeared next to colour edges and invalid bands) say: prints, labels and
+    tape, while objects side by side at one height leave a gap. Merging runs in rounds on
+    the merged regions' summed statistics, so that a label is merged once the pieces of
+    the box around it are.
+
+    Parameters
+    ----------
+    labels : (H, W) int32
+        Region labels, 0 = none.
+    stats : dict
+        :func:`pair_statistics` of ``labels``.
+    cfg : DepthSegmenterConfig
+        Merge thresholds.
+    moments : (max_label + 1, 10) float64
+        :func:`region_moments` of ``labels``.
+    chroma : (max_label + 1, 5) float64
+        Per region: pixel count, sums of the rgb chromaticity and of the grey level
+        (see ``_region_chroma`` in depth.py).
+    max_rounds : int
+        Most merge rounds.
+    bridge_gap_px : float
+        With a positive value, flat regions of one plane and colour that a part lying
+        across them separates are then joined when their boxes are at most this far
+        apart (pixels; see :func:`_bridged`).
+
+    Returns
+    -------
+    (H, W) int32 labels, numbered 1.. without gaps.
+
     """
     n = int(labels.max())
     if n == 0 or len(stats['a']) == 0:
         return labels
-    smooth = stats['dot'] > np.cos(np.deg2rad(cfg.normal_edge_deg))
-    faces = stats['dot'] < np.cos(np.deg2rad(cfg.merge_convex_deg))
-    if planes is not None and flat is not None:
-        a, b = stats['a'], stats['b']
-        same = np.einsum('ij,ij->i', planes[a, :3], planes[b, :3]) > np.cos(np.deg2rad(10.0))
-        # Only faces that look up at the camera (labels and tape on tops); bin walls and
-        # steep faces are left to the crease tests.
-        up = np.abs(planes[:, 2]) > np.cos(np.deg2rad(45.0))
-        smooth = smooth | (flat[a] & flat[b] & up[a] & up[b] & same
-                           & (stats['coplanar'] > 0.8))
-    per = stats['perimeter']
-    enclosed = stats['count'] > cfg.merge_enclosed * np.minimum(
-        per[stats['a']], per[stats['b']])
-    geometric = ((stats['count'] >= cfg.merge_min_boundary_px) & (stats['step'] < 0.5)
-                 & (stats['concave'] < cfg.merge_max_concave) & (smooth | faces))
-    ok = geometric & ((stats['chroma'] < cfg.merge_max_chroma) | enclosed)
-    if chroma is not None:
-        ok |= _sandwiched(stats, geometric & ~ok, chroma, cfg.merge_max_chroma)
-    parent = np.arange(n + 1)
+    total = np.arange(n + 1)
+    for _ in range(max_rounds):
+        ok = _mergeable(stats, cfg, moments, chroma)
+        if not ok.any():
+            break
+        root = _union(len(moments), stats['a'][ok], stats['b'][ok], stats['count'][ok])
+        _, root = np.unique(root, return_inverse=True)
+        total = root[total]
+        m = int(root.max()) + 1
+        moments = np.stack([np.bincount(root, weights=c, minlength=m) for c in moments.T],
+                           axis=1)
+        chroma = np.stack([np.bincount(root, weights=c, minlength=m) for c in chroma.T],
+                          axis=1)
+        stats = _relabel_stats(stats, root)
+        if len(stats['a']) == 0:
+            break
+    if bridge_gap_px > 0 and len(stats['a']):
+        merged = total.astype(np.int32)[labels]
+        pairs = _bridged(stats, moments, chroma, merged, cfg, max_gap_px=bridge_gap_px)
+        if len(pairs):
+            root = _union(len(moments), pairs[:, 0], pairs[:, 1], np.ones(len(pairs)))
+            _, root = np.unique(root, return_inverse=True)
+            total = root[total]
+    return total.astype(np.int32)[labels]
+
+
+def _bridged(stats: dict, moments: np.ndarray, chroma: np.ndarray, labels: np.ndarray,
+             cfg: DepthSegmenterConfig, *, max_gap_px: float) -> np.ndarray:
+    """
+    (K, 2) region pairs that one object shows on both sides of a part lying across it.
+
+    Two regions are joined when one region lies over both (nearer to the camera along
+    most of each boundary), they are flat, on one plane (each centroid within 2.5
+    ``depth_edge_m`` per metre of range of the other's plane, normals within 10 deg), of
+    one colour (chromaticity within half ``merge_max_chroma``, brightness within 25%)
+    and their bounding boxes at most ``max_gap_px`` apart.
+    """
+    a, b = stats['a'], stats['b']
+    near = np.maximum(stats['near'], 1.0)
+    m = len(moments)
+    enough = stats['near'] >= 3
+    under_b = enough & (stats['hi_near'] / near > 0.5)
+    under_a = enough & (stats['lo_near'] / near > 0.5)
+    # over[x, o]: region o lies over region x.
+    over = np.zeros((m, m), bool)
+    over[a[under_b], b[under_b]] = True
+    over[b[under_a], a[under_a]] = True
+    planes, rms = moment_planes(moments)
+    centre = moments[:, 1:4] / np.maximum(moments[:, :1], 1.0)
+    flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(centre[:, 2], 0.1)
+    ids = np.flatnonzero(over.any(axis=1) & flat)
+    if len(ids) < 2:
+        return np.zeros((0, 2), int)
+    i, j = np.triu_indices(len(ids), 1)
+    x, y = ids[i], ids[j]
+    mean_chroma = chroma[:, 1:4] / np.maximum(chroma[:, :1], 1.0)
+    grey = chroma[:, 4] / np.maximum(chroma[:, 0], 1.0)
+    tol = 2.5 * cfg.depth_edge_m * centre[x, 2]
+    off_xy = np.abs(np.einsum('ij,ij->i', planes[x, :3], centre[y]) + planes[x, 3])
+    off_yx = np.abs(np.einsum('ij,ij->i', planes[y, :3], centre[x]) + planes[y, 3])
+    ok = ((over[x] & over[y]).any(axis=1)
+          & (np.einsum('ij,ij->i', planes[x, :3], planes[y, :3]) > np.cos(np.deg2rad(10.0)))
+          & (off_xy < tol) & (off_yx < tol)
+          & (np.linalg.norm(mean_chroma[x] - mean_chroma[y], axis=1)
+             < 0.5 * cfg.merge_max_chroma)
+          & (grey[x] < 1.25 * grey[y]) & (grey[y] < 1.25 * grey[x]))
+    if not ok.any():
+        return np.zeros((0, 2), int)
+    boxes = ndimage.find_objects(labels)
+    out = []
+    for u, v in zip(x[ok], y[ok]):
+        bu, bv = boxes[u - 1], boxes[v - 1]
+        if bu is None or bv is None:
+            continue
+        gap = max(bu[0].start - bv[0].stop, bv[0].start - bu[0].stop,
+                  bu[1].start - bv[1].stop, bv[1].start - bu[1].stop)
+        if gap <= max_gap_px:
+            out.append((u, v))
+    return np.asarray(out, int).reshape(-1, 2)
+
+
+def _union(m: int, a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(m,) root of each label after joining the pairs ``a``-``b`` (smallest label wins)."""
+    parent = np.arange(m)
 
     def find(i: int) -> int:
         while parent[i] != i:
@@ -206,13 +379,44 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
             i = parent[i]
         return i
 
-    for i in np.flatnonzero(ok)[np.argsort(-stats['count'][ok])]:
-        ra, rb = find(stats['a'][i]), find(stats['b'][i])
+    for i in np.argsort(-weight):
+        ra, rb = find(a[i]), find(b[i])
         if ra != rb:
             parent[max(ra, rb)] = min(ra, rb)
-    roots = np.array([find(i) for i in range(n + 1)])
-    _, compact = np.unique(roots, return_inverse=True)
-    return compact.astype(np.int32)[labels]
+    return np.array([find(i) for i in range(m)])
+
+
+def _mergeable(stats: dict, cfg: DepthSegmenterConfig, moments: np.ndarray,
+               chroma: np.ndarray) -> np.ndarray:
+    """(P,) bool: region pairs of :func:`merge_regions` to merge in this round."""
+    a, b = stats['a'], stats['b']
+    count = np.maximum(stats['count'], 1.0)
+    near = np.maximum(stats['near'], 1.0)
+    dot = stats['dot'] / count
+    planes, rms = moment_planes(moments)
+    zc = moments[:, 3] / np.maximum(moments[:, 0], 1.0)
+    flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
+    smooth = dot > np.cos(np.deg2rad(cfg.normal_edge_deg))
+    faces = dot < np.cos(np.deg2rad(cfg.merge_convex_deg))
+    same = np.einsum('ij,ij->i', planes[a, :3], planes[b, :3]) > np.cos(np.deg2rad(10.0))
+    # Only faces that look up at the camera (labels and tape on tops); bin walls and
+    # steep faces are left to the crease tests.
+    up = np.abs(planes[:, 2]) > np.cos(np.deg2rad(45.0))
+    planar = (flat[a] & flat[b] & up[a] & up[b] & same
+              & (stats['coplanar'] / count > 0.8))
+    per = stats['perimeter']
+    enclosed = stats['near'] > cfg.merge_enclosed * np.minimum(per[a], per[b])
+    long_enough = (stats['count'] >= cfg.merge_min_boundary_px) & (stats['near'] >= 2)
+    no_step = stats['step'] / near < 0.5
+    geometric = long_enough & no_step & (
+        planar | ((stats['concave'] / count < cfg.merge_max_concave) & (smooth | faces)))
+    # One plane without a step across the boundary is one surface whatever its colours
+    # (labels, prints, tape): objects side by side at one height leave a gap.
+    printed = long_enough & planar & (stats['step'] / near < 0.2)
+    ok = (geometric & ((stats['chroma'] / count < cfg.merge_max_chroma) | enclosed)) | printed
+    mean_chroma = chroma[:, 1:] / np.maximum(chroma[:, :1], 1.0)
+    ok |= _sandwiched(stats, geometric & ~ok, mean_chroma, cfg.merge_max_chroma)
+    return ok
 
 
 def _sandwiched(stats: dict, candidate: np.ndarray, chroma: np.ndarray,
@@ -238,7 +442,7 @@ def _sandwiched(stats: dict, candidate: np.ndarray, chroma: np.ndarray,
         for j in range(len(pairs)):
             for k in range(j + 1, len(pairs)):
                 u, v = other[j], other[k]
-                shared = stats['count'][pairs[j]] + stats['count'][pairs[k]]
+                shared = stats['near'][pairs[j]] + stats['near'][pairs[k]]
                 if (np.linalg.norm(chroma[u] - chroma[v]) < max_chroma
                         and shared > 0.5 * per[t]):
                     out[pairs[j]] = out[pairs[k]] = True

@@ -20,18 +20,24 @@ by default), all vectorised (OpenCV / numpy, no per-pixel Python):
    floor noise above it (sigma from the smoothed floor's spread below the plane), at
    least 4 mm and at most ``support_distance_m``, so that thin parts stay.
 4. Edges: depth steps measured off the local surface on both sides (so steep faces are not
-   cut), sharp normal creases (a smooth cylinder or sphere is not cut) and colour edges,
-   both thinned to their ridge so that they do not eat narrow parts.
+   cut), clear jumps in range between steady neighbours (narrow parts, whose normals are
+   all smeared), narrow valleys of the raw depth (gaps the median filter closes), sharp
+   normal creases (a smooth cylinder or sphere is not cut) and colour edges, both thinned
+   to their ridge so that they do not eat narrow parts.
 5. Regions: connected components of the eroded edge-free foreground, grown back over the
    edges and invalid pixels to the nearest region; measured foreground blobs that no
    seed reached (rings, crank arms, small spheres) become regions of their own.
-6. Merging of neighbouring regions whose shared boundary has no depth step, no concave
-   crease, and either no crease or a sharp convex one (the faces of one object), with
-   similar chromaticity unless the boundary is most of one region's outline (a label),
-   or the region is a stripe between two regions of one colour (packing tape). Two flat
-   upward-facing regions on one plane (per-region least-squares planes) count as
-   crease-free whatever the smeared normals at their boundary say.
-7. Full-resolution masks: a pixel is floor when its raw depth and the smoothed depth
+6. Merging, in rounds on summed boundary statistics, of neighbouring regions whose shared
+   boundary has no depth step, no concave crease, and either no crease or a sharp convex
+   one (the faces of one object), with similar chromaticity unless the boundary is most
+   of one region's outline (a label), or the region is a stripe between two regions of
+   one colour (packing tape). Two flat upward-facing regions on one plane (per-region
+   least-squares planes) without a step between them are one surface whatever their
+   colours (prints). Then flat regions of one plane and colour on both sides of a part
+   lying across them (a bar over a plate) are joined (``bridge_max_gap_px``).
+7. Pixels without depth in short runs (the stereo shadow left of raised parts, dropouts
+   at depth edges) take the label of the run end of their colour.
+8. Full-resolution masks: a pixel is floor when its raw depth and the smoothed depth
    around it both say so; the score is the share of a mask's outline that stands clear
    above its surroundings, damped for small masks.
 """
@@ -44,8 +50,8 @@ from scipy import ndimage
 from ._depth_geometry import (bin_footprint, cell_floor_plane, cell_footprint, dot,
                               fill_invalid, fit_support_plane, plane_height, Planes,
                               point_planes, rays, refine_floor_plane, smoothed_normals)
-from ._depth_regions import (boundary_scores, grow_labels, merge_regions, pair_statistics,
-                             region_planes)
+from ._depth_regions import (boundary_scores, grow_labels, merge_regions, moment_planes,
+                             pair_statistics, region_moments)
 from ..camera import CameraIntrinsics, check_depth
 from ..config import DepthSegmenterConfig
 from ..types import CellGeometry, Segmentation
@@ -126,6 +132,7 @@ class DepthSegmenter:
 
         measured = valid
         z, valid = fill_invalid(depth_s, valid)
+        z_raw = z
         if cfg.smoothing_px > 0:
             z = cv2.medianBlur(z, 5 if cfg.smoothing_px >= 2 else 3)
         points = point_planes(z, ray_x, ray_y)
@@ -151,14 +158,22 @@ class DepthSegmenter:
             # 3 sigma, never under 4 mm (quantisation and the plane's own error).
             thr = float(np.clip(3.0 * np.sqrt(np.mean(below * below)), 0.004, thr))
             floor = valid & (height < thr)
+        colour = self._colour_edges(rgb_s)
         background = floor | ~valid
         if inside is not None:
             background |= ~inside
         foreground = ~background
 
-        steps, edges = self._edges(z, points, normals, rgb_s, foreground, r)
-        # Eroded so that slivers between parallel edges do not seed regions.
-        seeds = cv2.erode((foreground & ~edges).astype(np.uint8), np.ones((3, 3), np.uint8))
+        steps, edges = self._edges(z, points, normals, colour, foreground, r)
+        # Narrow gaps between objects of one height vanish in the median filter: a
+        # measured pixel well behind the raw depth on both sides is a step too.
+        gaps = _valleys(z_raw, measured, 2.5 * cfg.depth_edge_m) & foreground
+        steps |= gaps
+        edges |= gaps
+        # Eroded (4-neighbour cross: a square would cut narrow diagonal parts) so that
+        # slivers between parallel edges do not seed regions.
+        seeds = cv2.erode((foreground & ~edges).astype(np.uint8),
+                          cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))
         n_seed, seed_labels = cv2.connectedComponents(seeds, connectivity=4)
         counts = np.bincount(seed_labels.ravel(), minlength=n_seed)
         # Fragments smaller than this are edge noise: they are grown over, not kept.
@@ -172,15 +187,15 @@ class DepthSegmenter:
         labels = _label_unseeded(labels, foreground & measured, cfg.min_area_px * area_px)
 
         usable = valid & ~_near(edges, 1) & (labels > 0)
-        planes, rms = region_planes(labels, points, usable)
-        m = int(labels.max()) + 1
-        zc = np.bincount(labels[usable], weights=z[usable], minlength=m) / np.maximum(
-            np.bincount(labels[usable], minlength=m), 1)
-        flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
+        moments = region_moments(labels, points, usable)
+        planes, _ = moment_planes(moments)
         stats = pair_statistics(labels, steps, points, normals, rgb_s, offset=2 * r + 2,
                                 planes=planes, plane_tol=2.0 * cfg.depth_edge_m)
-        labels = merge_regions(labels, stats, cfg, planes=planes, flat=flat,
-                               chroma=_region_chroma(labels, rgb_s, usable))
+        labels = merge_regions(labels, stats, cfg, moments=moments,
+                               chroma=_region_chroma(labels, rgb_s, usable),
+                               bridge_gap_px=cfg.bridge_max_gap_px / f)
+        # Depth-less runs (stereo shadow, edge dropouts) go to the side of their colour.
+        labels = _assign_unmeasured(labels, measured, rgb_s, inside, max_run=16 // f)
         clear = boundary_scores(labels, z, cfg.depth_edge_m)
         self.debug = {'background': background, 'edges': edges, 'labels': labels,
                       'height': height, 'seeds': seed_labels, 'inside': inside}
@@ -252,7 +267,26 @@ class DepthSegmenter:
                                    margin=cfg.wall_margin_m)
         return plane, height, floor, inside
 
-    def _edges(self, z: np.ndarray, points: Planes, normals: Planes, rgb: np.ndarray,
+    def _colour_edges(self, rgb: np.ndarray) -> np.ndarray:
+        """(H, W) bool thinned Lab colour edges (none when ``color_edge`` is 0)."""
+        cfg = self.config
+        if cfg.color_edge <= 0:
+            return np.zeros(rgb.shape[:2], bool)
+        lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
+        ones = np.ones((1, 3), np.float32)
+        gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
+        # Squared gradient summed over the channels (cv2.transform: a fast channel sum).
+        gx2 = cv2.transform(gx * gx, ones)
+        gy2 = cv2.transform(gy * gy, ones)
+        grad2 = gx2 + gy2
+        # Non-maximum suppression across the edge (Canny-like), for thin edges.
+        ridge = np.where(gx2 >= gy2,
+                         (grad2 >= _shift(grad2, -1, 1)) & (grad2 >= _shift(grad2, 1, 1)),
+                         (grad2 >= _shift(grad2, -1, 0)) & (grad2 >= _shift(grad2, 1, 0)))
+        return ridge & (grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2)
+
+    def _edges(self, z: np.ndarray, points: Planes, normals: Planes, colour: np.ndarray,
                foreground: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) bool depth steps (along the normal), and all edges (steps, creases, colour)."""
         cfg = self.config
@@ -265,7 +299,14 @@ class DepthSegmenter:
             d = [_shift(p, 1, axis) - p for p in points]
             na = [_shift(n, -far, axis) for n in normals]
             nb = [_shift(n, far + 1, axis) for n in normals]
-            step = np.minimum(np.abs(dot(d, na)), np.abs(dot(d, nb))) > tol
+            dz = np.abs(d[2])
+            # A jump is also a jump in range: smeared normals across a narrow part tilt
+            # the planes enough for the spacing of its pixels alone to look like a step.
+            step = (np.minimum(np.abs(dot(d, na)), np.abs(dot(d, nb))) > tol) & (dz > tol)
+            # A clear jump in range between steady neighbours is a step whatever the
+            # normals say: across a narrow part (a ring on a box) they are all smeared.
+            step |= (dz > 2.5 * tol) & (
+                dz > 1.5 * np.maximum(_shift(dz, -1, axis), _shift(dz, 1, axis)))
             steps |= step | _shift(step, -1, axis)
         edges = steps.copy()
         # A crease is a normal change that does not grow with the spacing of the test:
@@ -274,25 +315,20 @@ class DepthSegmenter:
         # Normals within the filter's reach of a step are meaningless.
         smeared = _near(steps, 3 * r + 1)
         for axis in (0, 1):
-            near = _angle_across(normals, axis, r)
-            wide = _angle_across(normals, axis, 2 * r)
-            crease = (near > thr) & ((wide < 1.5 * near) | (near > 2.5 * thr))
+            # Cosines of the angles, so that only the few candidates need an arccos.
+            near = _cos_across(normals, axis, r)
+            crease = (near < np.cos(thr)) & ~smeared
             # Only the ridge of the angle profile: a crease band 2r wide would eat narrow
             # parts.
-            crease &= (near >= _shift(near, -1, axis)) & (near >= _shift(near, 1, axis))
-            edges |= crease & ~smeared
-        if cfg.color_edge > 0:
-            lab = cv2.cvtColor(rgb, cv2.COLOR_RGB2LAB)
-            gx = cv2.Sobel(lab, cv2.CV_16S, 1, 0, ksize=3).astype(np.float32)
-            gy = cv2.Sobel(lab, cv2.CV_16S, 0, 1, ksize=3).astype(np.float32)
-            gx2 = (gx * gx).sum(axis=2)
-            gy2 = (gy * gy).sum(axis=2)
-            grad2 = gx2 + gy2
-            # Non-maximum suppression across the edge (Canny-like), for thin edges.
-            ridge = np.where(gx2 >= gy2,
-                             (grad2 >= _shift(grad2, -1, 1)) & (grad2 >= _shift(grad2, 1, 1)),
-                             (grad2 >= _shift(grad2, -1, 0)) & (grad2 >= _shift(grad2, 1, 0)))
-            edges |= ridge & (grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2)
+            crease &= (near <= _shift(near, -1, axis)) & (near <= _shift(near, 1, axis))
+            idx = np.flatnonzero(crease)
+            if len(idx):
+                wide = _cos_across(normals, axis, 2 * r).ravel()[idx]
+                a_near = np.arccos(np.clip(near.ravel()[idx], -1.0, 1.0))
+                a_wide = np.arccos(np.clip(wide, -1.0, 1.0))
+                crease.ravel()[idx] = (a_wide < 1.5 * a_near) | (a_near > 2.5 * thr)
+            edges |= crease
+        edges |= colour
         return steps, edges & foreground
 
     def _to_segmentation(self, labels: np.ndarray, clear: np.ndarray,
@@ -322,15 +358,22 @@ class DepthSegmenter:
 
 
 def _region_chroma(labels: np.ndarray, rgb: np.ndarray, usable: np.ndarray) -> np.ndarray:
-    """(max_label + 1, 3) mean rgb chromaticity of each region's ``usable`` pixels."""
+    """
+    Colour sums of each region's ``usable`` pixels, to merge regions by.
+
+    Returns (max_label + 1, 5) float64: pixel count, sums of the rgb chromaticity (3) and
+    of the grey level (0-1).
+    """
     m = int(labels.max()) + 1
     sel = usable & (labels > 0)
     c = rgb[sel].astype(np.float32) + 1.0
     c /= c.sum(axis=1, keepdims=True)
     lab = labels[sel]
-    n = np.maximum(np.bincount(lab, minlength=m), 1)
-    return np.stack([np.bincount(lab, weights=c[:, i], minlength=m) / n for i in range(3)],
-                    axis=1)
+    grey = rgb[sel].astype(np.float32).mean(axis=1) / 255.0
+    return np.stack([np.bincount(lab, minlength=m)]
+                    + [np.bincount(lab, weights=c[:, i], minlength=m) for i in range(3)]
+                    + [np.bincount(lab, weights=grey, minlength=m)],
+                    axis=1).astype(np.float64)
 
 
 def _label_unseeded(labels: np.ndarray, foreground: np.ndarray, min_px: float) -> np.ndarray:
@@ -355,10 +398,83 @@ def _label_unseeded(labels: np.ndarray, foreground: np.ndarray, min_px: float) -
     return np.where(new > 0, new, labels)
 
 
-def _angle_across(normals: Planes, axis: int, s: int) -> np.ndarray:
-    """(H, W) angle (rad) between the normals ``s`` px before and after each pixel."""
-    c = dot([_shift(n, -s, axis) for n in normals], [_shift(n, s, axis) for n in normals])
-    return np.arccos(np.clip(c, -1.0, 1.0))
+def _assign_unmeasured(labels: np.ndarray, measured: np.ndarray, rgb: np.ndarray,
+                       inside: np.ndarray | None, *, max_run: int) -> np.ndarray:
+    """
+    Label the pixels without depth from the measured pixels around them, by colour.
+
+    A short run of unmeasured pixels along a row or a column (the stereo shadow left of
+    a raised part, dropouts at depth edges) lies between two measured ends; each of its
+    pixels takes the label (0 = background) of the end whose colour it is closer to, so
+    that a shadow on the surface below goes to that surface, not to the part casting it.
+    The shorter of a pixel's two runs decides; runs longer than ``max_run`` px are left
+    as they are.
+    """
+    gap = ~measured
+    if not gap.any():
+        return labels
+    out = labels.copy()
+    best = np.full(labels.shape, max_run + 1, np.int32)
+    for axis in (1, 0):
+        row, start, stop = _runs(gap if axis == 1 else np.ascontiguousarray(gap.T), max_run)
+        if not len(row):
+            continue
+        n = stop - start
+        run = np.repeat(np.arange(len(row)), n)
+        along = start[run] + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        row, lo, hi, length = row[run], start[run] - 1, stop[run], n[run]
+        if axis == 1:
+            pix, a, b = (row, along), (row, lo), (row, hi)
+        else:
+            pix, a, b = (along, row), (lo, row), (hi, row)
+        keep = length < best[pix]
+        if inside is not None:
+            keep &= inside[pix]
+        pix, a, b = ((u[keep], v[keep]) for u, v in (pix, a, b))
+        c = rgb[pix].astype(np.int16)
+        closer_a = np.abs(c - rgb[a]).sum(axis=1) <= np.abs(c - rgb[b]).sum(axis=1)
+        out[pix] = np.where(closer_a, labels[a], labels[b])
+        best[pix] = length[keep]
+    return out
+
+
+def _runs(mask: np.ndarray, max_run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Find the runs of ``mask`` along its rows, at most ``max_run`` long, off the border.
+
+    Returns ``row, start, stop`` (stop exclusive) of each run.
+    """
+    h, w = mask.shape
+    padded = np.zeros((h, w + 2), np.int8)
+    padded[:, 1:-1] = mask
+    change = np.flatnonzero(np.diff(padded, axis=1))
+    # Zero padding on both sides: run starts and stops alternate.
+    row, start = np.divmod(change[0::2], w + 1)
+    stop = change[1::2] % (w + 1)
+    ok = (start > 0) & (stop < w) & (stop - start <= max_run)
+    return row[ok], start[ok], stop[ok]
+
+
+def _valleys(z: np.ndarray, measured: np.ndarray, tol: float, *, width: int = 2
+             ) -> np.ndarray:
+    """
+    (H, W) bool: measured pixels of narrow valleys (gaps) in the raw depth ``z``.
+
+    A pixel is in a valley when, along a row or a column, some pixel at most ``width``
+    px away on each side is nearer than it by more than ``tol`` per metre of range.
+    """
+    out = np.zeros(z.shape, bool)
+    thr = z * np.float32(1.0 - tol)
+    for axis in (0, 1):
+        before = np.minimum.reduce([_shift(z, -k, axis) for k in range(1, width + 1)])
+        after = np.minimum.reduce([_shift(z, k, axis) for k in range(1, width + 1)])
+        out |= np.maximum(before, after) < thr
+    return out & measured
+
+
+def _cos_across(normals: Planes, axis: int, s: int) -> np.ndarray:
+    """(H, W) cosine of the angle between the normals ``s`` px before and after each pixel."""
+    return dot([_shift(n, -s, axis) for n in normals], [_shift(n, s, axis) for n in normals])
 
 
 def _inner_floor(mask: np.ndarray) -> np.ndarray:
@@ -385,8 +501,19 @@ def _inner_floor(mask: np.ndarray) -> np.ndarray:
 def _shift(a: np.ndarray, k: int, axis: int) -> np.ndarray:
     """``out[p] = a[p + k]`` along ``axis`` (0 rows, 1 columns), edge values replicated."""
     n = a.shape[axis]
-    idx = np.clip(np.arange(n) + k, 0, n - 1)
-    return np.take(a, idx, axis=axis)
+    k = max(-n, min(n, int(k)))
+    out = np.empty_like(a)
+    # Slice copies: several times faster than np.take with clipped indices.
+    src, dst, edge, fill = ([slice(None)] * a.ndim for _ in range(4))
+    if k >= 0:
+        src[axis], dst[axis] = slice(k, n), slice(0, n - k)
+        edge[axis], fill[axis] = slice(n - 1, n), slice(n - k, n)
+    else:
+        src[axis], dst[axis] = slice(0, n + k), slice(-k, n)
+        edge[axis], fill[axis] = slice(0, 1), slice(0, -k)
+    out[tuple(dst)] = a[tuple(src)]
+    out[tuple(fill)] = a[tuple(edge)]
+    return out
 
 
 def _near(mask: np.ndarray, distance: int) -> np.ndarray:
