@@ -65,6 +65,8 @@
         mask_threshold: 0.5
         # Smallest mask kept (pixels). Range [0, 1000000].
         min_mask_area_px: 100
+        # On the CPU, fold batch norms into the convolutions and run 3x3 convolutions with Winograd (NNPACK) kernels.
+        cpu_kernels: true
       sam:
         # Refine masks with SAM (needs a checkpoint).
         enabled: false

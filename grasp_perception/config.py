@@ -104,6 +104,8 @@ class MaskRCNNConfig:
     rpn_post_nms_top_n: int = param(300, 'RPN proposals kept at test time.', min=10, max=5000)
     mask_threshold: float = param(0.5, 'Mask probability threshold.', min=0.0, max=1.0)
     min_mask_area_px: int = param(100, 'Smallest mask kept (pixels).', min=0, max=1000000)
+    cpu_kernels: bool = param(True, 'On the CPU, fold batch norms into the convolutions and '
+                              'run 3x3 convolutions with Winograd (NNPACK) kernels.')
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ loaded through the same files the trainer writes.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 from grasp_perception.camera import CameraIntrinsics
@@ -90,6 +91,102 @@ def test_fast_paste_matches_torchvision():
                                (H, W))[:, 0].numpy() > 0.5
     assert ours.shape == ref.shape == (6, H, W)
     assert (ours != ref).sum() <= 0.01 * max(ref.sum(), 1)  # rounding at mask borders
+
+
+# -- CPU kernels -----------------------------------------------------------------------
+
+def _random_norm_stats(model, seed: int = 1) -> None:
+    """Give every batch norm non-trivial statistics, so that folding has work to do."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0.0, 0.2, generator=g)
+            m.running_var.uniform_(0.5, 2.0, generator=g)
+            m.weight.data.uniform_(0.5, 1.5, generator=g)
+            m.bias.data.normal_(0.0, 0.2, generator=g)
+
+
+@pytest.mark.parametrize('arch, frozen', [('resnet50_fpn', False), ('resnet50_fpn', True),
+                                          ('mobilenet_v3_fpn', False)])
+def test_fold_batchnorm_is_exact(arch, frozen):
+    from torchvision.ops.misc import FrozenBatchNorm2d
+    torch.manual_seed(0)
+    model = mr.create_model(arch, min_size=96, frozen_bn=frozen)
+    _random_norm_stats(model)
+    if frozen:  # FrozenBatchNorm2d keeps its statistics in buffers: set them too
+        g = torch.Generator().manual_seed(2)
+        for m in model.modules():
+            if isinstance(m, FrozenBatchNorm2d):
+                m.running_var.uniform_(0.5, 2.0, generator=g)
+                m.bias.normal_(0.0, 0.2, generator=g)
+    model.eval()
+    x = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        ref = model.backbone(x)
+    with pytest.raises(ValueError, match='eval mode'):
+        mr.fold_batchnorm(model.train())
+    model.eval()
+    norms = (torch.nn.BatchNorm2d, FrozenBatchNorm2d)
+    before = sum(isinstance(m, norms) for m in model.modules())
+    assert mr.fold_batchnorm(model) == before > 0  # every backbone norm has a conv before it
+    assert not any(isinstance(m, norms) for m in model.modules())
+    with torch.inference_mode():
+        out = model.backbone(x)
+    for key in ref:
+        err = (out[key] - ref[key]).abs().max() / ref[key].abs().max()
+        assert err < 1e-4, (key, float(err))
+
+
+@pytest.mark.skipif(not mr.winograd_available(), reason='torch built without NNPACK')
+@pytest.mark.parametrize('channels, size, batch, padding, bias', [
+    (8, (10, 12), 1, 1, True), (16, (7, 7), 5, 1, False), (4, (9, 5), 2, 0, True)])
+def test_winograd_conv_matches_conv2d(channels, size, batch, padding, bias):
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(
+        torch.nn.Conv2d(channels, 6, 3, padding=padding, bias=bias),
+        torch.nn.Conv2d(6, 6, 3, stride=2),  # stride 2: not swapped
+        torch.nn.Conv2d(6, 6, 1))  # 1x1: not swapped
+    x = torch.randn(batch, channels, *size)
+    with torch.inference_mode():
+        ref = model(x)
+    assert mr.use_winograd_convs(model) == 1
+    assert type(model[0]).__name__ == 'WinogradConv2d' and type(model[1]) is torch.nn.Conv2d
+    with torch.inference_mode():
+        out = model(x)
+        empty = model(x[:0])  # NNPACK rejects empty batches: the plain conv runs them
+    assert out.shape == ref.shape and empty.shape == (0, *ref.shape[1:])
+    torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-4 * float(ref.abs().max()))
+    # With autograd on, the ordinary convolution runs (and gradients flow).
+    x.requires_grad_(True)
+    model(x).sum().backward()
+    assert x.grad is not None and x.grad.shape == x.shape
+
+
+def test_cpu_kernels_give_the_same_detections(tmp_path):
+    """The optimised CPU path finds the detections of the plain one, box and mask."""
+    from scipy.optimize import linear_sum_assignment
+    from torchvision.ops import box_iou
+    torch.manual_seed(0)
+    model = mr.create_model('mobilenet_v3_fpn', input='rgbd', min_size=96)
+    _random_norm_stats(model)
+    path = tmp_path / 'stats.pt'
+    mr.save_weights(model, path, arch='mobilenet_v3_fpn', input='rgbd')
+    kw = {'arch': 'mobilenet_v3_fpn', 'input': 'rgbd', 'min_size': 96,
+          'score_threshold': 0.0, 'detections_per_image': 10, 'min_mask_area_px': 0}
+    fast = mr.build_maskrcnn(path, 'cpu', **kw)
+    plain = mr.build_maskrcnn(path, 'cpu', cpu_kernels=False, **kw)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.model.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in plain.model.modules())
+    rgb, depth = _frame()
+    a, b = plain.predict(rgb, depth), fast.predict(rgb, depth)
+    assert len(a) == len(b) == 10
+    iou = box_iou(torch.from_numpy(a.boxes), torch.from_numpy(b.boxes)).numpy()
+    rows, cols = linear_sum_assignment(-iou)
+    assert iou[rows, cols].min() > 0.99
+    for r, c in zip(rows, cols):
+        union = (a.masks[r] | b.masks[c]).sum()
+        assert (a.masks[r] & b.masks[c]).sum() >= 0.95 * union
+    np.testing.assert_allclose(np.sort(a.scores), np.sort(b.scores), atol=1e-4)
 
 
 # -- weights files and their errors ----------------------------------------------------
@@ -181,6 +278,16 @@ def test_segmenter_plugs_into_build_segmenter(mobilenet_weights):
     # Loaded once: the same segmenter gives the same answer again.
     again = seg.segment(rgb, depth, K)
     np.testing.assert_array_equal(out.masks, again.masks)
+
+
+def test_frame_without_detections_gives_an_empty_segmentation(mobilenet_weights):
+    # Scores are never above 1: nothing is detected.
+    cfg = _config(mobilenet_weights)
+    cfg = dataclasses.replace(cfg, maskrcnn=dataclasses.replace(cfg.maskrcnn,
+                                                                score_threshold=1.0))
+    seg = build_segmenter(cfg)
+    out = seg.segment(*_frame(), K)
+    assert len(out) == 0 and out.masks.shape == (0, H, W) and out.boxes.shape == (0, 4)
 
 
 def test_segmenter_rejects_bad_frames(mobilenet_weights):

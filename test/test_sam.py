@@ -56,6 +56,9 @@ def test_merge_keeps_the_detector_mask_below_min_score():
     np.testing.assert_array_equal(out.masks[2], seg.masks[2])
     with pytest.raises(ValueError, match='do not match'):
         sam_mod.merge_refined(seg, sam_masks[:2], iou[:2], min_score=0.8)
+    none = sam_mod.merge_refined(Segmentation.empty((H, W)), np.zeros((0, H, W), bool),
+                                 np.zeros(0, np.float32), min_score=0.8)
+    assert none.masks.shape == (0, H, W)
 
 
 def test_checkpoint_errors(tmp_path):

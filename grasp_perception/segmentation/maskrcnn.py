@@ -16,10 +16,18 @@ The network input is one of
   unchanged 3-channel stem (and COCO-initialised filters) can be used;
 * ``rgbd``: 4 channels, colour plus the normalised depth, with the first convolution
   widened to 4 input channels (the depth filter starts as the mean of the colour filters).
+
+On the CPU the loaded model is prepared for inference (:func:`optimize_for_cpu`): batch
+norms are folded into the convolutions and 3x3 stride-1 convolutions run with NNPACK's
+Winograd kernels, which need about a fifth of the multiplications; the outputs are the
+same to float rounding. With fewer test-time proposals and in-box mask pasting this makes
+the CPU path 1.5-2.4x as fast as torchvision's defaults (ResNet-50-FPN v1: 2.1 -> 1.4 s per
+640x480 frame on 2 cores; ``bench/bench_maskrcnn.py``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import logging
 import os
 from pathlib import Path
@@ -469,6 +477,147 @@ def resolve_device(device: str) -> Any:
     return torch.device(device)
 
 
+# -- CPU inference kernels -------------------------------------------------------------
+
+def fold_batchnorm(model: Any) -> int:
+    """
+    Fold each inference-mode batch norm into the convolution before it, in place.
+
+    Covers the layouts torchvision's detection models use: containers that run their
+    children in order (``Sequential``, such as ``Conv2dNormActivation`` and ResNet's
+    ``downsample``, and the ``IntermediateLayerGetter`` that holds the ResNet stem) with a
+    ``Conv2d`` child directly followed by a ``BatchNorm2d`` or ``FrozenBatchNorm2d``
+    child, and ResNet blocks (``convK`` followed by ``bnK``). The convolution's weight is
+    scaled per output channel by ``s = gamma / sqrt(var + eps)``, it gains the bias
+    ``beta + (bias - mean) * s``, and the norm becomes ``Identity``: the same function up
+    to float rounding. Norms in other places are left as they are.
+
+    Parameters
+    ----------
+    model
+        a ``torch.nn.Module`` in eval mode; it must not be trained afterwards
+
+    Returns
+    -------
+    The number of norms folded.
+
+    """
+    import torch
+    from torchvision.models.detection.backbone_utils import IntermediateLayerGetter
+    from torchvision.models.resnet import BasicBlock, Bottleneck
+    from torchvision.ops.misc import FrozenBatchNorm2d
+
+    if model.training:
+        raise ValueError('fold_batchnorm needs a model in eval mode (model.eval())')
+    norm_types = (torch.nn.BatchNorm2d, FrozenBatchNorm2d)
+    pairs = []
+    for parent in model.modules():
+        if isinstance(parent, (torch.nn.Sequential, IntermediateLayerGetter)):
+            names = list(parent._modules)
+            pairs += [(parent, a, b) for a, b in zip(names, names[1:])]
+        elif isinstance(parent, (Bottleneck, BasicBlock)):
+            pairs += [(parent, f'conv{i}', f'bn{i}') for i in (1, 2, 3)
+                      if hasattr(parent, f'conv{i}')]
+    folded = 0
+    for parent, conv_name, norm_name in pairs:
+        conv = getattr(parent, conv_name)
+        norm = getattr(parent, norm_name)
+        if not (type(conv) is torch.nn.Conv2d and isinstance(norm, norm_types)):
+            continue
+        if getattr(norm, 'running_var', None) is None:
+            continue  # batch statistics even in eval: nothing to fold
+        with torch.no_grad():
+            gamma = norm.weight if norm.weight is not None else torch.ones_like(
+                norm.running_var)
+            beta = norm.bias if norm.bias is not None else torch.zeros_like(
+                norm.running_var)
+            scale = gamma * torch.rsqrt(norm.running_var + norm.eps)
+            bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
+            conv.weight.mul_(scale.reshape(-1, 1, 1, 1))
+            conv.bias = torch.nn.Parameter(beta + (bias - norm.running_mean) * scale,
+                                           requires_grad=False)
+        setattr(parent, norm_name, torch.nn.Identity())
+        folded += 1
+    return folded
+
+
+@functools.lru_cache(maxsize=None)
+def _winograd_conv2d_type() -> type:
+    import torch
+
+    class WinogradConv2d(torch.nn.Conv2d):
+        """
+        A 3x3, stride-1 ``Conv2d`` run by NNPACK's Winograd kernels where it can be.
+
+        Winograd F(6x6, 3x3) needs about a fifth of the multiplications of a direct
+        convolution; on a 2-core AVX2 CPU that makes the FPN and RPN convolutions on the
+        stride-4 map 3-4x faster than oneDNN's. Float32 CPU inference only: anything else
+        (CUDA, half precision, autograd, an empty batch) runs the ordinary convolution.
+        """
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            if x.device.type != 'cpu' or x.dtype != torch.float32 or x.dim() != 4 \
+                    or x.shape[0] == 0 or self.weight.dtype != torch.float32 \
+                    or (torch.is_grad_enabled()
+                        and (x.requires_grad or self.weight.requires_grad)):
+                return super().forward(x)
+            return torch._nnpack_spatial_convolution(x.contiguous(), self.weight,
+                                                     self.bias, list(self.padding))
+
+    return WinogradConv2d
+
+
+def winograd_available() -> bool:
+    """Whether this torch build has working NNPACK (Winograd) CPU convolutions."""
+    import torch
+    try:
+        # Also initialises NNPACK, which its convolutions need first.
+        return bool(torch._nnpack_available())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def use_winograd_convs(model: Any) -> int:
+    """
+    Swap every 3x3, stride-1, ungrouped ``Conv2d`` of ``model`` for a Winograd one.
+
+    The new modules share the old parameters; outputs agree to float rounding (relative
+    error ~1e-5). Returns the number of convolutions swapped, 0 where NNPACK is missing.
+    """
+    import torch
+    if not winograd_available():
+        return 0
+    cls = _winograd_conv2d_type()
+    swapped = 0
+    for parent in list(model.modules()):
+        for name, conv in list(parent._modules.items()):
+            if type(conv) is not torch.nn.Conv2d or conv.kernel_size != (3, 3) \
+                    or conv.stride != (1, 1) or conv.dilation != (1, 1) or conv.groups != 1 \
+                    or conv.padding_mode != 'zeros' or isinstance(conv.padding, str):
+                continue
+            new = cls(conv.in_channels, conv.out_channels, 3, padding=conv.padding,
+                      bias=conv.bias is not None, device='meta')
+            new.weight = conv.weight
+            new.bias = conv.bias
+            new.train(conv.training)
+            setattr(parent, name, new)
+            swapped += 1
+    return swapped
+
+
+def optimize_for_cpu(model: Any) -> dict:
+    """
+    Prepare a Mask R-CNN for CPU inference, in place: eval mode, folded norms, Winograd.
+
+    Returns ``{'folded_norms': n, 'winograd_convs': m}``. The model is for inference
+    only afterwards (its norms are gone).
+    """
+    model.eval()
+    model.requires_grad_(False)
+    return {'folded_norms': fold_batchnorm(model),
+            'winograd_convs': use_winograd_convs(model)}
+
+
 # -- inference -------------------------------------------------------------------------
 
 class MaskRCNNPredictor:
@@ -548,7 +697,7 @@ class MaskRCNNPredictor:
             pasted = paste_masks_in_image(torch.from_numpy(probs)[:, None],
                                           torch.from_numpy(boxes), (h, w))
             masks = pasted[:, 0].numpy() > self.mask_threshold
-        keep = masks.reshape(len(masks), -1).sum(axis=1) >= max(self.min_mask_area_px, 1)
+        keep = masks.reshape(len(masks), h * w).sum(axis=1) >= max(self.min_mask_area_px, 1)
         return Segmentation(masks[keep], scores[keep], boxes[keep])
 
     def _forward(self, tensor: Any) -> tuple[Any, Any, Any]:
@@ -627,7 +776,8 @@ def build_maskrcnn(weights_path: str | os.PathLike | None, device: str = 'auto',
                    detections_per_image: int = 50, rpn_pre_nms_top_n: int | None = None,
                    rpn_post_nms_top_n: int = 300, mask_threshold: float = 0.5,
                    min_mask_area_px: int = 100, half: bool = True, fast_paste: bool = True,
-                   channels_last: bool = False, seed: int = 0) -> MaskRCNNPredictor:
+                   channels_last: bool = False, cpu_kernels: bool = True,
+                   seed: int = 0) -> MaskRCNNPredictor:
     """
     Build a Mask R-CNN predictor, loading its weights once.
 
@@ -658,6 +808,10 @@ def build_maskrcnn(weights_path: str | os.PathLike | None, device: str = 'auto',
         OpenCV in-box mask pasting (else torchvision's)
     channels_last
         channels-last memory format for the convolutions
+    cpu_kernels
+        on the CPU, fold the batch norms into the convolutions and run the 3x3
+        convolutions with Winograd kernels (:func:`optimize_for_cpu`; same outputs to
+        float rounding; ResNet-50-FPN 1.4x faster on 2 cores)
     seed
         torch seed of the random initialisation (when ``weights_path`` is None)
 
@@ -694,6 +848,10 @@ def build_maskrcnn(weights_path: str | os.PathLike | None, device: str = 'auto',
             log.info('%s has %d classes; merging its foreground classes into "object"',
                      info.path, num_classes - 1)
     model.to(dev)
+    if cpu_kernels and dev.type == 'cpu':
+        done = optimize_for_cpu(model)
+        log.debug('CPU kernels: %(folded_norms)d norms folded, %(winograd_convs)d '
+                  'Winograd convolutions', done)
     return MaskRCNNPredictor(model, arch=arch, input=input, device=dev, half=half,
                              score_threshold=score_threshold, nms_threshold=nms_threshold,
                              detections_per_image=detections_per_image,
@@ -758,7 +916,7 @@ def build_maskrcnn_segmenter(config: SegmentationConfig) -> MaskRCNNSegmenter:
         score_threshold=mc.score_threshold, nms_threshold=mc.nms_threshold,
         detections_per_image=mc.detections_per_image,
         rpn_post_nms_top_n=mc.rpn_post_nms_top_n, mask_threshold=mc.mask_threshold,
-        min_mask_area_px=mc.min_mask_area_px, half=mc.half)
+        min_mask_area_px=mc.min_mask_area_px, half=mc.half, cpu_kernels=mc.cpu_kernels)
     refiner = None
     if config.sam.enabled:
         from .sam import build_sam_refiner

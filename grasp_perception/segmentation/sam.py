@@ -152,7 +152,7 @@ def merge_refined(segmentation: Segmentation, masks: np.ndarray, iou: np.ndarray
     if masks.shape != segmentation.masks.shape or len(iou) != len(masks):
         raise ValueError(f'refined masks {masks.shape} / scores {iou.shape} do not match '
                          f'the segmentation {segmentation.masks.shape}')
-    use = (iou >= min_score) & masks.reshape(len(masks), -1).any(axis=1)
+    use = (iou >= min_score) & masks.any(axis=(1, 2))
     out = segmentation.masks.copy()
     out[use] = masks[use]
     return Segmentation(out, segmentation.scores.copy(), segmentation.boxes.copy())
