@@ -17,7 +17,7 @@ import time
 import cv2
 import numpy as np
 
-from .camera import CameraIntrinsics, check_depth, RigidTransform
+from .camera import backproject_depth, CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
 from .grasping.grasp_point import (edge_clearance, fallback_grasp_pixels, fill_small_holes,
@@ -333,14 +333,8 @@ class GraspPipeline:
         def voxels(half: int) -> tuple[np.ndarray, int, int, int, int]:
             u0, u1 = max(int(pixel[0]) - half, 0), min(int(pixel[0]) + half + 1, w)
             v0, v1 = max(int(pixel[1]) - half, 0), min(int(pixel[1]) + half + 1, h)
-            vv, uu = np.nonzero(valid[v0:v1, u0:u1])
-            # intrinsics.backproject's arithmetic, written into (3, N) rows, which
-            # voxel_downsample reads without a copy.
-            cols = np.empty((3, len(uu)))
-            cols[2] = depth[v0:v1, u0:u1][vv, uu]
-            cols[0] = (uu + u0 - intrinsics.cx) * cols[2] / intrinsics.fx
-            cols[1] = (vv + v0 - intrinsics.cy) * cols[2] / intrinsics.fy
-            return voxel_downsample(cols.T, voxel_size=voxel), u0, v0, u1, v1
+            pts, _ = backproject_depth(depth, intrinsics, valid, window=(u0, v0, u1, v1))
+            return voxel_downsample(pts, voxel_size=voxel), u0, v0, u1, v1
 
         if query is not None:
             pts, u0, v0, u1, v1 = voxels(int(np.ceil(0.5 * radius * intrinsics.fx / z)) + 1)

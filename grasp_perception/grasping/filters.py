@@ -86,8 +86,7 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     # 2.5 sigma of the depth noise at this range (sigma grows with range squared).
     tol = max(config.seal_tolerance_m, 2.5 * config.depth_noise_at_1m_m * z * z)
     r = config.cup_radius_m
-    u = intrinsics.fx * position[0] / z + intrinsics.cx
-    v = intrinsics.fy * position[1] / z + intrinsics.cy
+    u, v = intrinsics.project(position[None])[0]
     # The footprint projects to at most r * f / z' pixels; widen for tilted planes.
     half = int(np.ceil(1.5 * r * max(intrinsics.fx, intrinsics.fy) / z)) + 1
     h, w = depth.shape
