@@ -79,7 +79,7 @@
     grasp:
       # Grasp pixel: mask centroid projected onto the skeleton, or the raw centroid (baseline). One of skeleton, centroid.
       grasp_point: "skeleton"
-      # Grasp points tried per object: when one fails the seal or tilt check, the next is the interior point nearest the centroid, a cup radius clear of the mask edge and a cup diameter from those tried. Range [1, 50].
+      # Grasp points tried per object: when one fails the seal or tilt check, the next is the interior point nearest the centroid, a cup radius clear of the mask edge and a cup diameter from those tried; when the first is too near the mask edge, the one retry is the mask's widest spot. Range [1, 50].
       max_attempts: 4
       # Parts with two interior holes: orientation from the big hole to the small one, grasp point halfway (first paper).
       use_holes: true
@@ -103,6 +103,8 @@
       min_edge_distance_px: 0.0
       # Extra clearance (pixels) beyond the cup radius kept from the mask edge, for masks that bleed by a pixel. Range [0.0, 50.0].
       edge_margin_px: 1.5
+      # Extra clearance (pixels) beyond the cup radius for the retry at the mask's widest spot, when the first grasp pixel is too near the edge: a mask that bled is widest where it bled. Range [0.0, 50.0].
+      widest_edge_margin_px: 2.5
       # Seed of the Theil-Sen subset sampling (reproducible output). Range [0, 2147483647].
       seed: 0
     suction:
@@ -123,8 +125,10 @@
       demote_occluded: true
       # Depth step just outside a mask that counts as an object lying over it (m). Range [0.001, 0.2].
       occluder_step_m: 0.008
-      # Share of the ring around a mask (its pixels with depth on both sides) that must be occluders; lower values demote objects next to a taller neighbour or a split of the same object. Range [0.0, 1.0].
-      occluder_fraction: 0.12
+      # Share of the ring around a mask (its pixels with depth on both sides) that must be occluders inside the mask's convex hull: an object lying across another cuts a notch into its outline, a taller neighbour beside it does not. Range [0.0, 1.0].
+      occluder_fraction: 0.06
+      # Share of that ring that must be occluders anywhere: an occluder hiding a whole side of the object leaves no notch. Range [0.0, 1.0].
+      occluder_side_fraction: 0.2
     frames:
       # Robot base frame (REP-105).
       base_frame: "base_link"

@@ -138,7 +138,8 @@ class GraspConfig:
     max_attempts: int = param(
         4, 'Grasp points tried per object: when one fails the seal or tilt check, the next '
         'is the interior point nearest the centroid, a cup radius clear of the mask edge and '
-        'a cup diameter from those tried.', min=1, max=50)
+        'a cup diameter from those tried; when the first is too near the mask edge, the one '
+        "retry is the mask's widest spot.", min=1, max=50)
     use_holes: bool = param(
         True, 'Parts with two interior holes: orientation from the big hole to the small '
         'one, grasp point halfway (first paper).')
@@ -166,6 +167,10 @@ class GraspConfig:
     edge_margin_px: float = param(
         1.5, 'Extra clearance (pixels) beyond the cup radius kept from the mask edge, for '
         'masks that bleed by a pixel.', min=0.0, max=50.0)
+    widest_edge_margin_px: float = param(
+        2.5, "Extra clearance (pixels) beyond the cup radius for the retry at the mask's "
+        'widest spot, when the first grasp pixel is too near the edge: a mask that bled is '
+        'widest where it bled.', min=0.0, max=50.0)
     seed: int = param(0, 'Seed of the Theil-Sen subset sampling (reproducible output).',
                       min=0, max=2**31 - 1)
 
@@ -199,9 +204,13 @@ class RankingConfig:
         0.008, 'Depth step just outside a mask that counts as an object lying over it (m).',
         min=0.001, max=0.2)
     occluder_fraction: float = param(
-        0.12, 'Share of the ring around a mask (its pixels with depth on both sides) that '
-        'must be occluders; lower values demote objects next to a taller neighbour or a '
-        'split of the same object.', min=0.0, max=1.0)
+        0.06, 'Share of the ring around a mask (its pixels with depth on both sides) that '
+        "must be occluders inside the mask's convex hull: an object lying across another "
+        'cuts a notch into its outline, a taller neighbour beside it does not.',
+        min=0.0, max=1.0)
+    occluder_side_fraction: float = param(
+        0.2, 'Share of that ring that must be occluders anywhere: an occluder hiding a '
+        'whole side of the object leaves no notch.', min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)

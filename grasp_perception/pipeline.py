@@ -20,8 +20,8 @@ import numpy as np
 from .camera import backproject_depth, CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
-from .grasping.grasp_point import (edge_clearance, fallback_grasp_pixels, fill_small_holes,
-                                   mask_centroid, skeleton_grasp_point)
+from .grasping.grasp_point import (clearest_pixel, edge_clearance, fallback_grasp_pixels,
+                                   fill_small_holes, mask_centroid, skeleton_grasp_point)
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
 from .grasping.surface_normal import fit_plane, k_nearest, median, voxel_downsample
@@ -202,7 +202,27 @@ class GraspPipeline:
         pixel = np.asarray(pixel, dtype=np.float64)
         crop = _ObjectCrop(mask, (x0, y0, x1, y1), m, d, valid, k, z_med)
         first = self._grasp_at(crop, cand, pixel, axis_2d, depth, intrinsics, cam_to_base, rng)
-        if first.reason not in _RETRY_REASONS or g.max_attempts < 2:
+        if g.max_attempts < 2:
+            return first
+        if first.reason is RejectReason.NEAR_EDGE:
+            # The skeleton point of a thin part (a ring, a bracket's arm) may sit
+            # where it narrows, or where depth dropouts pulled the skeleton off
+            # the mask's middle: the cup may still fit where the part is widest.
+            # No disc wider than the mask's area fits (most small fragments).
+            needed = (g.min_edge_distance_px or cup_px) + g.widest_edge_margin_px
+            if np.sqrt(area / np.pi) < needed:
+                return first
+            widest = clearest_pixel(m, valid=valid, centroid=centroid)
+            if widest is None or widest[1] < edge_clearance(m, pixel) + 0.5:
+                return first
+            retry = GraspCandidate(instance=index, pixel=widest[0] + offset,
+                                   mask_area_px=area, attempt=1)
+            # The widest spot of a mask that bled over a few pixels is where it
+            # bled, so the retry keeps a wider margin from the edge.
+            retry = self._grasp_at(crop, retry, widest[0], axis_2d, depth, intrinsics,
+                                   cam_to_base, rng, edge_margin_px=g.widest_edge_margin_px)
+            return retry if retry.accepted else first
+        if first.reason not in _RETRY_REASONS:
             return first
         # A cup that does not seal or is too tilted at the first point (a crease,
         # a step between merged objects, a curved side) may fit elsewhere on the
@@ -221,8 +241,13 @@ class GraspPipeline:
 
     def _grasp_at(self, crop: _ObjectCrop, cand: GraspCandidate, pixel: np.ndarray,
                   axis_2d: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics,
-                  cam_to_base: RigidTransform, rng: np.random.Generator) -> GraspCandidate:
-        """Fit, pose and filter one grasp ``pixel`` (crop coordinates) of an object."""
+                  cam_to_base: RigidTransform, rng: np.random.Generator, *,
+                  edge_margin_px: float | None = None) -> GraspCandidate:
+        """
+        Fit, pose and filter one grasp ``pixel`` (crop coordinates) of an object.
+
+        ``edge_margin_px`` overrides ``grasp.edge_margin_px``.
+        """
         cfg = self.config
         g = cfg.grasp
         m, d, valid, k, z_med = crop.m, crop.d, crop.valid, crop.k, crop.z_med
@@ -236,8 +261,9 @@ class GraspPipeline:
         # the plane fit because it is the most common rejection and cheap.
         u, v = int(round(pixel[0])), int(round(pixel[1]))
         query_z = float(d[v, u]) if valid[v, u] else z_med
+        margin = g.edge_margin_px if edge_margin_px is None else edge_margin_px
         min_clear_here = ((g.min_edge_distance_px or cfg.suction.cup_radius_m * k.fx / query_z)
-                          + g.edge_margin_px)
+                          + margin)
         clearance = edge_clearance(m, pixel)
         if clearance < min_clear_here:
             return reject(RejectReason.NEAR_EDGE,
@@ -298,7 +324,8 @@ class GraspPipeline:
         if cfg.ranking.demote_occluded:  # only ranking needs it
             cand.occluded = is_occluded(crop.mask, depth, crop.box,
                                         step_m=cfg.ranking.occluder_step_m,
-                                        min_fraction=cfg.ranking.occluder_fraction)
+                                        min_fraction=cfg.ranking.occluder_fraction,
+                                        min_side_fraction=cfg.ranking.occluder_side_fraction)
         return cand
 
     def _score(self, p_base: np.ndarray, valid: np.ndarray, depth: np.ndarray,

@@ -1,11 +1,12 @@
 """Known-answer tests of each geometric step of the grasp computation."""
 import cv2
 from grasp_perception.camera import backproject_depth, CameraIntrinsics, RigidTransform
-from grasp_perception.config import BinConfig, SuctionConfig, WorkspaceConfig
+from grasp_perception.config import BinConfig, RankingConfig, SuctionConfig, WorkspaceConfig
 from grasp_perception.grasping.filters import (
     approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace, is_occluded)
 from grasp_perception.grasping.grasp_point import (
-    edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid, skeleton_grasp_point)
+    clearest_pixel, edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid,
+    skeleton_grasp_point)
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
@@ -379,6 +380,28 @@ def test_rigid_transform_round_trip():
     np.testing.assert_allclose(t.inverse().apply(t.apply(pts)), pts, atol=1e-12)
 
 
+def test_clearest_pixel_is_the_widest_spot():
+    # A 12 px wide bar ending in a 41 x 41 px tab: the widest spot is the tab's
+    # centre, 21 px from the edge, whatever the bar's share of the area (pixels
+    # within 0.5 px of that tie, and the one nearest the centroid wins).
+    mask = np.zeros((80, 200), bool)
+    mask[34:46, 10:150] = True
+    mask[20:61, 150:191] = True
+    pixel, clearance = clearest_pixel(mask, centroid=mask_centroid(mask))
+    np.testing.assert_allclose(pixel, [170, 40], atol=1.0)
+    assert clearance >= 20.5 and clearance == pytest.approx(edge_clearance(mask, pixel), abs=1e-3)
+    # Where the grasp may not land (no depth on the tab) it stays on the bar.
+    valid = np.ones_like(mask)
+    valid[:, 150:] = False
+    pixel, clearance = clearest_pixel(mask, valid=valid, centroid=np.array([60.0, 40.0]))
+    assert pixel[0] < 150 and clearance == pytest.approx(6.0)
+    assert pixel[0] == pytest.approx(60.0, abs=0.5)  # among the ties, nearest the centroid
+    assert clearest_pixel(mask, valid=np.zeros_like(mask)) is None
+    for fn in (clearest_pixel, skeleton_grasp_point):
+        with pytest.raises(ValueError, match='valid has shape'):
+            fn(mask, valid=np.ones((3, 3), bool))
+
+
 def test_fallback_grasp_pixels_are_interior_spaced_and_nearest_first():
     region = np.zeros((80, 180), bool)
     region[10:70, 10:170] = True  # 60 x 160 px
@@ -419,5 +442,30 @@ def test_occlusion_is_seen_through_edge_dropouts(occluder):
     ring = (cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)) > 0) & ~mask
     drop = ring & (rng.random(ring.shape) < 0.8)
     depth[drop] = np.nan
-    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=0.008,
-                       min_fraction=0.12) is occluder
+    cfg = RankingConfig()
+    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+                       min_fraction=cfg.occluder_fraction,
+                       min_side_fraction=cfg.occluder_side_fraction) is occluder
+
+
+@pytest.mark.parametrize('lying_over', [True, False])
+def test_occlusion_needs_a_notch_in_the_outline(lying_over):
+    # An object at 0.70 m with something 50 mm nearer at its top-right: lying over
+    # its corner (the mask loses the corner: a notch), or standing beside it
+    # (the mask stays a rectangle). Both border ~15% of the ring.
+    depth = np.full((100, 100), 0.80, np.float32)
+    mask = np.zeros((100, 100), bool)
+    mask[20:80, 20:60] = True
+    depth[mask] = 0.70
+    if lying_over:
+        depth[10:35, 45:75] = 0.65
+        mask[20:35, 45:60] = False
+    else:
+        depth[10:35, 60:75] = 0.65
+    cfg = RankingConfig()
+    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+                       min_fraction=cfg.occluder_fraction,
+                       min_side_fraction=cfg.occluder_side_fraction) is lying_over
+    # Counted anywhere on the ring, the neighbour beside it would be an occluder too.
+    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+                       min_fraction=0.0, min_side_fraction=0.06)

@@ -141,6 +141,32 @@ def test_grasp_on_a_step_falls_back_to_a_point_that_seals():
     np.testing.assert_allclose(best.pose_base.rotation[:, 2], [0, 0, -1], atol=0.02)
 
 
+def test_thin_part_is_grasped_where_it_is_widest():
+    # A 22 mm wide bar (too narrow for the 20 mm cup with the edge margin) ending in
+    # a 40 mm tab that three dropout lines cross (x = 0.06, 0.07, 0.08 m): the depth
+    # region is widest on the bar, so the skeleton point is too near the mask's
+    # edge; the retry at the mask's widest spot with depth seals on the tab.
+    rgb, depth, labels = box_scene([(-0.10, 0.05, -0.011, 0.011, 0.05),
+                                    (0.05, 0.09, -0.02, 0.02, 0.05)])
+    for x in (0.06, 0.07, 0.08):
+        column = int(round(K.cx + K.fx * x / (CAMERA_HEIGHT - 0.05)))
+        depth[:, column:column + 2] = np.nan
+    seg = Segmentation.from_masks((labels > 0)[None])
+    single = GraspPipeline(PipelineConfig().replace({'grasp.max_attempts': 1}))
+    result = single.process(rgb, depth, K, segmentation=seg)
+    assert not result.accepted and result.rejected[0].reason is RejectReason.NEAR_EDGE
+    best = GraspPipeline(PipelineConfig()).process(rgb, depth, K, segmentation=seg).best
+    assert best is not None and best.attempt == 1
+    x, y, z = best.pose_base.translation
+    assert 0.06 < x < 0.08 and y == pytest.approx(0.0, abs=0.003)
+    assert z == pytest.approx(0.05, abs=0.002)
+    np.testing.assert_allclose(best.pose_base.rotation[:, 2], [0, 0, -1], atol=0.02)
+    # The retry keeps its own, wider margin: more than the tab's half width fails.
+    wide = GraspPipeline(PipelineConfig().replace({'grasp.widest_edge_margin_px': 10.0}))
+    result = wide.process(rgb, depth, K, segmentation=seg)
+    assert not result.accepted and result.rejected[0].reason is RejectReason.NEAR_EDGE
+
+
 def test_occluded_object_is_ranked_after_a_lower_free_one():
     # Box 1 is the highest object but a thin bar lies across its edge 3 cm above it.
     rgb, depth, labels = box_scene([(-0.15, -0.03, -0.05, 0.05, 0.10),

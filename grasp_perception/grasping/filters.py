@@ -130,7 +130,7 @@ def _percentile(x: np.ndarray, q: float) -> float:
 
 
 def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, int], *,
-                step_m: float, min_fraction: float) -> bool:
+                step_m: float, min_fraction: float, min_side_fraction: float = 1.0) -> bool:
     """
     Tell whether something lies over the object: nearer surfaces just outside its mask.
 
@@ -138,6 +138,12 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     2 pixels; ring pixels more than ``step_m`` nearer the camera are occluders.
     Only ring pixels with depth on both sides vote: sensors lose depth along
     edges, and counting those pixels as free hid most occluders.
+
+    An object lying across another cuts a notch into its silhouette, so the
+    occluders that count are those inside the mask's convex hull; a taller
+    neighbour beside the object, or a split-off part of the same object, borders
+    it along the hull and does not count. An occluder hiding a whole side leaves
+    no notch: it counts when it fills ``min_side_fraction`` of the ring.
 
     Parameters
     ----------
@@ -150,7 +156,9 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     step_m
         Depth step (m) that counts as lying over the object.
     min_fraction
-        Share of the voting ring pixels that must be occluders.
+        Share of the voting ring pixels that must be occluders inside the hull.
+    min_side_fraction
+        Share of the voting ring pixels, anywhere, that must be occluders.
 
     """
     h, w = mask.shape
@@ -159,7 +167,8 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     m = mask[y0:y1, x0:x1]
     d = depth[y0:y1, x0:x1]
     kernel = np.ones((5, 5), np.uint8)
-    ring = (cv2.dilate(m.view(np.uint8), kernel) > 0) & ~m
+    m8 = m.view(np.uint8)
+    ring = (cv2.dilate(m8, kernel) > 0) & ~m
     inside = np.where(m & np.isfinite(d), d, np.inf).astype(np.float32)
     nearest_inside = cv2.erode(inside, kernel)  # min filter: nearest object depth
     voting = ring & np.isfinite(nearest_inside) & np.isfinite(d)
@@ -167,4 +176,12 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
     if n_voting == 0:
         return False
     over = voting & (d < nearest_inside - step_m)
-    return bool(np.count_nonzero(over) > min_fraction * n_voting)
+    n_over = int(np.count_nonzero(over))
+    if n_over > min_side_fraction * n_voting:
+        return True
+    if n_over <= min_fraction * n_voting:
+        return False
+    contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    hull = np.zeros_like(m8)
+    cv2.fillConvexPoly(hull, cv2.convexHull(np.concatenate(contours)), 1)
+    return bool(np.count_nonzero(over & (hull > 0)) > min_fraction * n_voting)

@@ -70,9 +70,9 @@ def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
 
     """
     mask = _check_mask(mask)
+    if valid is not None and np.shape(valid) != mask.shape:
+        raise ValueError(f'valid has shape {np.shape(valid)}, mask {mask.shape}')
     region = mask if valid is None else mask & _check_mask(valid)
-    if valid is not None and valid.shape != mask.shape:
-        raise ValueError(f'valid has shape {valid.shape}, mask {mask.shape}')
     if centroid is None:
         centroid = mask_centroid(mask)
     # Work on the bounding box only: skeletonisation dominates the cost otherwise.
@@ -204,6 +204,49 @@ def fallback_grasp_pixels(region: np.ndarray, *, centroid: np.ndarray, tried: np
             if len(chosen) > count:
                 break
     return np.array(chosen[1:]).reshape(-1, 2)
+
+
+def clearest_pixel(mask: np.ndarray, *, valid: np.ndarray | None = None,
+                   centroid: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+    """
+    Find the pixel of ``mask`` farthest from its boundary, where the widest cup fits.
+
+    For a thin part (a ring, a bracket's arm) the skeleton pixel nearest the
+    centroid may sit where the part narrows, and pixels lost to invalid depth
+    pull the skeleton off the mask's medial axis; this finds the widest spot.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+        The object's mask; clearance is measured from its boundary (outside the
+        array counts as outside), as :func:`edge_clearance` measures it.
+    valid : (H, W) bool, optional
+        Pixels where the grasp may land (valid depth).
+    centroid : (2,) float, optional
+        Among pixels within 0.5 px of the largest clearance, the one nearest this
+        ``(u, v)`` is returned (the first in raster order without it).
+
+    Returns
+    -------
+    ``((2,) float64 (u, v), clearance in pixels)``, or None when no pixel of
+    ``mask & valid`` exists.
+
+    """
+    mask = _check_mask(mask)
+    if valid is not None and np.shape(valid) != mask.shape:
+        raise ValueError(f'valid has shape {np.shape(valid)}, mask {mask.shape}')
+    region = mask if valid is None else mask & _check_mask(valid)
+    if not region.any():
+        return None
+    clearance = cv2.distanceTransform(np.pad(mask, 1).view(np.uint8), cv2.DIST_L2,
+                                      cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    clearance = np.where(region, clearance, 0.0)
+    best = float(clearance.max())
+    vv, uu = np.nonzero(clearance >= best - 0.5)
+    i = 0
+    if centroid is not None:
+        i = int(np.argmin((uu - centroid[0]) ** 2 + (vv - centroid[1]) ** 2))
+    return np.array([uu[i], vv[i]], dtype=np.float64), float(clearance[vv[i], uu[i]])
 
 
 def edge_clearance(mask: np.ndarray, pixel: np.ndarray) -> float:
