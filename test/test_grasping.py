@@ -427,25 +427,36 @@ def test_fallback_grasp_pixels_are_interior_spaced_and_nearest_first():
                               spacing_px=0.0, count=2)
 
 
+def object_on_floor() -> tuple[np.ndarray, np.ndarray]:
+    """Return a 40 x 60 px object mask at 0.70 m on a 0.80 m floor: (mask, depth)."""
+    depth = np.full((100, 100), 0.80, np.float32)
+    mask = np.zeros((100, 100), bool)
+    mask[20:80, 20:60] = True
+    depth[mask] = 0.70
+    return mask, depth
+
+
+def occluded_by_default(mask: np.ndarray, depth: np.ndarray) -> bool:
+    """Run is_occluded with the default ranking parameters on a mask inside (20, 20, 60, 80)."""
+    cfg = RankingConfig()
+    return is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+                       min_fraction=cfg.occluder_fraction,
+                       min_side_fraction=cfg.occluder_side_fraction)
+
+
 @pytest.mark.parametrize('occluder', [True, False])
 def test_occlusion_is_seen_through_edge_dropouts(occluder):
     # An object at 0.70 m whose right side disappears under a bar at 0.65 m (or,
     # without the bar, ends at the 0.80 m floor); 80% of the pixels around the
     # mask have no depth, as along real depth edges.
     rng = np.random.default_rng(3)
-    depth = np.full((100, 100), 0.80, np.float32)
-    mask = np.zeros((100, 100), bool)
-    mask[20:80, 20:60] = True
-    depth[mask] = 0.70
+    mask, depth = object_on_floor()
     if occluder:
         depth[15:85, 60:85] = 0.65
     ring = (cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)) > 0) & ~mask
     drop = ring & (rng.random(ring.shape) < 0.8)
     depth[drop] = np.nan
-    cfg = RankingConfig()
-    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
-                       min_fraction=cfg.occluder_fraction,
-                       min_side_fraction=cfg.occluder_side_fraction) is occluder
+    assert occluded_by_default(mask, depth) is occluder
 
 
 @pytest.mark.parametrize('lying_over', [True, False])
@@ -453,19 +464,13 @@ def test_occlusion_needs_a_notch_in_the_outline(lying_over):
     # An object at 0.70 m with something 50 mm nearer at its top-right: lying over
     # its corner (the mask loses the corner: a notch), or standing beside it
     # (the mask stays a rectangle). Both border ~15% of the ring.
-    depth = np.full((100, 100), 0.80, np.float32)
-    mask = np.zeros((100, 100), bool)
-    mask[20:80, 20:60] = True
-    depth[mask] = 0.70
+    mask, depth = object_on_floor()
     if lying_over:
         depth[10:35, 45:75] = 0.65
         mask[20:35, 45:60] = False
     else:
         depth[10:35, 60:75] = 0.65
-    cfg = RankingConfig()
-    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
-                       min_fraction=cfg.occluder_fraction,
-                       min_side_fraction=cfg.occluder_side_fraction) is lying_over
+    assert occluded_by_default(mask, depth) is lying_over
     # Counted anywhere on the ring, the neighbour beside it would be an occluder too.
-    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+    assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=RankingConfig().occluder_step_m,
                        min_fraction=0.0, min_side_fraction=0.06)
