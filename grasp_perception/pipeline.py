@@ -22,9 +22,10 @@ from .config import PipelineConfig
 from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
 from .grasping.grasp_point import (clearest_pixel, edge_clearance, fallback_grasp_pixels,
                                    fill_small_holes, mask_centroid, skeleton_grasp_point)
+from .grasping.order_statistics import median
 from .grasping.orientation import find_hole_pair, mask_major_axis
 from .grasping.pose import grasp_pose, image_axis_on_plane
-from .grasping.surface_normal import fit_plane, k_nearest, median, voxel_downsample
+from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
 from .segmentation.base import build_segmenter, Segmenter
 from .types import CellGeometry, GraspCandidate, PipelineResult, RejectReason, Segmentation
 

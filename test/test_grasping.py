@@ -7,6 +7,7 @@ from grasp_perception.grasping.filters import (
 from grasp_perception.grasping.grasp_point import (
     clearest_pixel, edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid,
     skeleton_grasp_point)
+from grasp_perception.grasping.order_statistics import median, percentile
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
@@ -474,3 +475,15 @@ def test_occlusion_needs_a_notch_in_the_outline(lying_over):
     # Counted anywhere on the ring, the neighbour beside it would be an occluder too.
     assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=RankingConfig().occluder_step_m,
                        min_fraction=0.0, min_side_fraction=0.06)
+
+
+@pytest.mark.parametrize('n', [1, 2, 7, 200, 201])
+def test_order_statistics_match_numpy(n):
+    x = np.random.default_rng(n).normal(size=n)
+    assert median(x) == np.median(x)
+    for q in (0.0, 2.5, 50.0, 98.0, 100.0):
+        assert percentile(x, q) == np.percentile(x, q)
+    with pytest.raises(ValueError, match='empty'):
+        median(x[:0])
+    with pytest.raises(ValueError, match='q must be'):
+        percentile(x, 101.0)

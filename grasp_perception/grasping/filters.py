@@ -9,6 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .order_statistics import percentile
 from .surface_normal import PlaneFit
 from ..camera import backproject_depth, CameraIntrinsics
 from ..config import BinConfig, SuctionConfig, WorkspaceConfig
@@ -110,23 +111,10 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
         return (f'{frac * 100:.0f}% of the cup footprint on the plane '
                 f'(< {config.seal_min_fraction * 100:.0f}%)')
     # A robust maximum: single noisy pixels must not veto a grasp.
-    above = _percentile(d, 98.0)
+    above = percentile(d, 98.0)
     if above > 2 * tol:
         return f'something {above * 1000:.1f} mm above the cup plane'
     return None
-
-
-def _percentile(x: np.ndarray, q: float) -> float:
-    """``np.percentile(x, q)`` (linear method) of a 1-D finite array, without its overhead."""
-    n = len(x)
-    index = (n - 1) * (q / 100)
-    lo = int(np.floor(index))
-    hi = min(lo + 1, n - 1)
-    part = np.partition(x, (lo, hi))
-    a, b = float(part[lo]), float(part[hi])
-    t = index - lo
-    # numpy's lerp: from the nearer end, so t = 0 and t = 1 give the end values exactly.
-    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
 
 
 def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, int], *,

@@ -14,6 +14,8 @@ from itertools import combinations
 
 import numpy as np
 
+from .order_statistics import median
+
 
 # Row orders giving a cross product's components: (a x b)_i = a_j b_k - a_k b_j.
 _NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
@@ -162,24 +164,6 @@ def lstsq_plane(points: np.ndarray, *, viewpoint: np.ndarray | None = None) -> P
     normal = _orient(vt[2], centre, viewpoint)
     mad = median(np.abs((points - centre) @ normal))
     return PlaneFit(normal, centre, mad)
-
-
-def median(x: np.ndarray) -> float:
-    """
-    Median of a 1-D finite float array: np.median's value without its overhead.
-
-    Parameters
-    ----------
-    x
-        (N,) float, N >= 1, no NaN
-
-    """
-    n = len(x)
-    k = n // 2
-    if n % 2:
-        return float(np.partition(x, k)[k])
-    part = np.partition(x, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2)
 
 
 def _spatial_median(xy1: np.ndarray, *, iterations: int = 30,
