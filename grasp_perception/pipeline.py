@@ -6,7 +6,8 @@ Per object (second paper, II-A): mask centroid projected onto the skeleton of
 back-projection of the object's depth, voxel downsampling, the K nearest points
 to the grasp point, a Theil-Sen plane giving the approach normal; then the pose,
 the filters (when the seal or tilt check fails, up to ``grasp.max_attempts`` - 1
-further interior points of the object are tried), and ranking by height in the
+further interior points of the object are tried; when the cup does not fit at the
+grasp pixel, the mask's widest spot), and ranking by height in the
 base frame, objects something seems to lie on last.
 """
 from __future__ import annotations
@@ -46,7 +47,8 @@ def check_rgb(rgb: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return rgb
 
 
-# Rejections that another point of the same object may avoid.
+# Rejections that the object's other interior points may avoid (a grasp too near
+# the mask edge has its own retry, at the mask's widest spot).
 _RETRY_REASONS = (RejectReason.SEAL, RejectReason.TILT)
 
 
@@ -205,6 +207,13 @@ class GraspPipeline:
         first = self._grasp_at(crop, cand, pixel, axis_2d, depth, intrinsics, cam_to_base, rng)
         if g.max_attempts < 2:
             return first
+
+        def retry_at(attempt: int, alt: np.ndarray, **kwargs) -> GraspCandidate:
+            retry = GraspCandidate(instance=index, pixel=alt + offset, mask_area_px=area,
+                                   attempt=attempt)
+            return self._grasp_at(crop, retry, alt, axis_2d, depth, intrinsics, cam_to_base,
+                                  rng, **kwargs)
+
         if first.reason is RejectReason.NEAR_EDGE:
             # The skeleton point of a thin part (a ring, a bracket's arm) may sit
             # where it narrows, or where depth dropouts pulled the skeleton off
@@ -216,12 +225,9 @@ class GraspPipeline:
             widest = clearest_pixel(m, valid=valid, centroid=centroid)
             if widest is None or widest[1] < edge_clearance(m, pixel) + 0.5:
                 return first
-            retry = GraspCandidate(instance=index, pixel=widest[0] + offset,
-                                   mask_area_px=area, attempt=1)
             # The widest spot of a mask that bled over a few pixels is where it
             # bled, so the retry keeps a wider margin from the edge.
-            retry = self._grasp_at(crop, retry, widest[0], axis_2d, depth, intrinsics,
-                                   cam_to_base, rng, edge_margin_px=g.widest_edge_margin_px)
+            retry = retry_at(1, widest[0], edge_margin_px=g.widest_edge_margin_px)
             return retry if retry.accepted else first
         if first.reason not in _RETRY_REASONS:
             return first
@@ -232,10 +238,7 @@ class GraspPipeline:
                                        min_clearance_px=min_clear, spacing_px=2.0 * cup_px,
                                        count=g.max_attempts - 1)
         for attempt, alt in enumerate(others, start=1):
-            retry = GraspCandidate(instance=index, pixel=alt + offset, mask_area_px=area,
-                                   attempt=attempt)
-            retry = self._grasp_at(crop, retry, alt, axis_2d, depth, intrinsics, cam_to_base,
-                                   rng)
+            retry = retry_at(attempt, alt)
             if retry.accepted:
                 return retry
         return first

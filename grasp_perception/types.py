@@ -126,7 +126,8 @@ class GraspCandidate:
     attempt : int
         Which of the object's grasp points this is: 0 the skeleton (or hole) point,
         higher a fallback point tried after the earlier ones failed the seal or
-        tilt check (``grasp.max_attempts``).
+        tilt check, or 1 the mask's widest spot after the first was too near the
+        mask edge (``grasp.max_attempts``).
 
     """
 

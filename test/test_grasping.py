@@ -7,7 +7,7 @@ from grasp_perception.grasping.filters import (
 from grasp_perception.grasping.grasp_point import (
     clearest_pixel, edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid,
     skeleton_grasp_point)
-from grasp_perception.grasping.order_statistics import median, percentile
+from grasp_perception.grasping.order_statistics import median, percentile, row_medians
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
@@ -481,9 +481,13 @@ def test_occlusion_needs_a_notch_in_the_outline(lying_over):
 def test_order_statistics_match_numpy(n):
     x = np.random.default_rng(n).normal(size=n)
     assert median(x) == np.median(x)
+    rows = np.stack([x, -x, x * x])
+    np.testing.assert_array_equal(row_medians(rows), np.median(rows, axis=1))
     for q in (0.0, 2.5, 50.0, 98.0, 100.0):
         assert percentile(x, q) == np.percentile(x, q)
     with pytest.raises(ValueError, match='empty'):
         median(x[:0])
+    with pytest.raises(ValueError, match='empty'):
+        row_medians(rows[:, :0])
     with pytest.raises(ValueError, match='q must be'):
         percentile(x, 101.0)

@@ -23,6 +23,25 @@ def _check_mask(mask: np.ndarray) -> np.ndarray:
     return mask.astype(bool, copy=False)
 
 
+def _mask_and_region(mask: np.ndarray, valid: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``(mask, mask & valid)`` as bool arrays; ``valid`` must have the mask's shape."""
+    mask = _check_mask(mask)
+    if valid is not None and np.shape(valid) != mask.shape:
+        raise ValueError(f'valid has shape {np.shape(valid)}, mask {mask.shape}')
+    return mask, mask if valid is None else mask & _check_mask(valid)
+
+
+def _clearance(mask: np.ndarray) -> np.ndarray:
+    """
+    (H, W) float32 distance (px) to the nearest pixel outside ``mask``, 0 outside it.
+
+    Beyond the array counts as outside, as in :func:`edge_clearance`.
+    """
+    return cv2.distanceTransform(np.pad(mask, 1).view(np.uint8), cv2.DIST_L2,
+                                 cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+
+
 def mask_centroid(mask: np.ndarray) -> np.ndarray | None:
     """
     Centroid ``(u, v)`` of a binary mask from its image moments.
@@ -69,10 +88,7 @@ def skeleton_grasp_point(mask: np.ndarray, *, valid: np.ndarray | None = None,
     (2,) float64 ``(u, v)`` of a skeleton pixel, or None when the region is empty.
 
     """
-    mask = _check_mask(mask)
-    if valid is not None and np.shape(valid) != mask.shape:
-        raise ValueError(f'valid has shape {np.shape(valid)}, mask {mask.shape}')
-    region = mask if valid is None else mask & _check_mask(valid)
+    mask, region = _mask_and_region(mask, valid)
     if centroid is None:
         centroid = mask_centroid(mask)
     # Work on the bounding box only: skeletonisation dominates the cost otherwise.
@@ -190,8 +206,7 @@ def fallback_grasp_pixels(region: np.ndarray, *, centroid: np.ndarray, tried: np
         raise ValueError(f'spacing_px must be > 0, got {spacing_px}')
     if count < 1 or not region.any():
         return np.empty((0, 2))
-    clearance = cv2.distanceTransform(np.pad(region, 1).astype(np.uint8), cv2.DIST_L2,
-                                      cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    clearance = _clearance(region)
     # Points a cup apart need no finer grid than half that spacing.
     step = max(1, int(spacing_px // 2))
     gv, gu = np.nonzero(clearance[::step, ::step] >= min_clearance_px)
@@ -232,15 +247,10 @@ def clearest_pixel(mask: np.ndarray, *, valid: np.ndarray | None = None,
     ``mask & valid`` exists.
 
     """
-    mask = _check_mask(mask)
-    if valid is not None and np.shape(valid) != mask.shape:
-        raise ValueError(f'valid has shape {np.shape(valid)}, mask {mask.shape}')
-    region = mask if valid is None else mask & _check_mask(valid)
+    mask, region = _mask_and_region(mask, valid)
     if not region.any():
         return None
-    clearance = cv2.distanceTransform(np.pad(mask, 1).view(np.uint8), cv2.DIST_L2,
-                                      cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    clearance = np.where(region, clearance, 0.0)
+    clearance = np.where(region, _clearance(mask), 0.0)
     best = float(clearance.max())
     vv, uu = np.nonzero(clearance >= best - 0.5)
     i = 0

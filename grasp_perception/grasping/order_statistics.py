@@ -30,6 +30,30 @@ def median(x: np.ndarray) -> float:
     return float((part[k - 1] + part[k]) / 2)
 
 
+def row_medians(a: np.ndarray) -> np.ndarray:
+    """
+    Median of each row of a 2-D finite float array: ``np.median(a, axis=1)``'s values.
+
+    Parameters
+    ----------
+    a
+        (R, N) float, N >= 1, no NaN
+
+    Returns
+    -------
+    (R,) float64
+
+    """
+    n = a.shape[1]
+    if n == 0:
+        raise ValueError('median of an empty array')
+    k = n // 2
+    if n % 2:
+        return np.partition(a, k, axis=1)[:, k]
+    part = np.partition(a, (k - 1, k), axis=1)
+    return (part[:, k - 1] + part[:, k]) / 2
+
+
 def percentile(x: np.ndarray, q: float) -> float:
     """
     Percentile of a 1-D finite float array: the value of numpy's default (linear) method.

@@ -14,7 +14,7 @@ from itertools import combinations
 
 import numpy as np
 
-from .order_statistics import median
+from .order_statistics import median, row_medians
 
 
 # Row orders giving a cross product's components: (a x b)_i = a_j b_k - a_k b_j.
@@ -173,12 +173,7 @@ def _spatial_median(xy1: np.ndarray, *, iterations: int = 30,
     # iteration: complex distances, and one product giving both weighted sums
     # and the weight total, keep it at four.
     m = xy1.shape[1]
-    k = m // 2
-    if m % 2:
-        cx, cy = np.partition(xy1[:2], k, axis=1)[:, k].tolist()
-    else:
-        part = np.partition(xy1[:2], (k - 1, k), axis=1)
-        cx, cy = ((part[:, k - 1] + part[:, k]) / 2).tolist()
+    cx, cy = row_medians(xy1[:2]).tolist()
     z = np.ascontiguousarray(xy1[:2].T).view(np.complex128).ravel()  # x + iy
     w = np.empty(m)
     with np.errstate(divide='ignore', invalid='ignore'):
@@ -242,13 +237,7 @@ def theil_sen_plane(points: np.ndarray, *, n_subsets: int = 300,
     viewpoint = np.zeros(3) if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)
     rng = np.random.default_rng(rng)
     # Column-wise median in one partition of the transposed copy.
-    cols = np.ascontiguousarray(points.T)
-    k = n // 2
-    if n % 2:
-        centre = np.partition(cols, k, axis=1)[:, k]
-    else:
-        part = np.partition(cols, (k - 1, k), axis=1)
-        centre = (part[:, k - 1] + part[:, k]) / 2
+    centre = row_medians(np.ascontiguousarray(points.T))
     local = points - centre
     _, s, vt = np.linalg.svd(local, full_matrices=False)
     if s[1] < 1e-9:
