@@ -96,10 +96,17 @@ def moment_planes(moments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return planes, rms
 
 
-def region_planes(labels: np.ndarray, points: Planes, usable: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares plane and rms of each region (see :func:`moment_planes`)."""
-    return moment_planes(region_moments(labels, points, usable))
+def _flat_planes(moments: np.ndarray, cfg: DepthSegmenterConfig
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Least-squares planes of :func:`region_moments`, and which regions are flat.
+
+    Flat: rms distance to the plane under 1.5 ``depth_edge_m`` per metre of range (at
+    least 0.1 m). Returns (M, 4) planes (see :func:`moment_planes`) and (M,) bool.
+    """
+    planes, rms = moment_planes(moments)
+    zc = moments[:, 3] / np.maximum(moments[:, 0], 1.0)
+    return planes, rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
 
 
 def _pairs(offset: int):
@@ -335,9 +342,8 @@ def _bridged(stats: dict, moments: np.ndarray, chroma: np.ndarray, labels: np.nd
     over = np.zeros((m, m), bool)
     over[a[under_b], b[under_b]] = True
     over[b[under_a], a[under_a]] = True
-    planes, rms = moment_planes(moments)
+    planes, flat = _flat_planes(moments, cfg)
     centre = moments[:, 1:4] / np.maximum(moments[:, :1], 1.0)
-    flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(centre[:, 2], 0.1)
     ids = np.flatnonzero(over.any(axis=1) & flat)
     if len(ids) < 2:
         return np.zeros((0, 2), int)
@@ -393,9 +399,7 @@ def _mergeable(stats: dict, cfg: DepthSegmenterConfig, moments: np.ndarray,
     count = np.maximum(stats['count'], 1.0)
     near = np.maximum(stats['near'], 1.0)
     dot = stats['dot'] / count
-    planes, rms = moment_planes(moments)
-    zc = moments[:, 3] / np.maximum(moments[:, 0], 1.0)
-    flat = rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
+    planes, flat = _flat_planes(moments, cfg)
     smooth = dot > np.cos(np.deg2rad(cfg.normal_edge_deg))
     faces = dot < np.cos(np.deg2rad(cfg.merge_convex_deg))
     same = np.einsum('ij,ij->i', planes[a, :3], planes[b, :3]) > np.cos(np.deg2rad(10.0))
