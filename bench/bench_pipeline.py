@@ -76,9 +76,10 @@ class StepTimer:
     """Wrap the pipeline module's step functions to time them (restored on exit)."""
 
     STEPS = ('mask_centroid', 'fill_small_holes', 'find_hole_pair', 'skeleton_grasp_point',
-             'mask_major_axis', 'voxel_downsample', 'k_nearest', 'fit_plane',
-             'image_axis_on_plane', 'grasp_pose', 'edge_clearance', 'is_occluded',
-             'check_workspace', 'check_tilt', 'check_bin', 'check_seal')
+             'clearest_pixel', 'fallback_grasp_pixels', 'mask_major_axis',
+             'voxel_downsample', 'k_nearest', 'fit_plane', 'image_axis_on_plane',
+             'grasp_pose', 'edge_clearance', 'is_occluded', 'check_workspace', 'check_tilt',
+             'check_bin', 'check_seal')
 
     def __init__(self) -> None:
         self.ms: dict[str, list[float]] = defaultdict(list)

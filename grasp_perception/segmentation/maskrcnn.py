@@ -21,8 +21,9 @@ On the CPU the loaded model is prepared for inference (:func:`optimize_for_cpu`)
 norms are folded into the convolutions and 3x3 stride-1 convolutions run with NNPACK's
 Winograd kernels, which need about a fifth of the multiplications; the outputs are the
 same to float rounding. With fewer test-time proposals and in-box mask pasting this makes
-the CPU path 1.5-2.4x as fast as torchvision's defaults (ResNet-50-FPN v1: 2.1 -> 1.4 s per
-640x480 frame on 2 cores; ``bench/bench_maskrcnn.py``).
+the CPU path 1.6x (ResNet-50-FPN v1: 2.33 -> 1.42 s per 640x480 frame with 20 detections
+on 2 cores) to 2.1x (v2 at the 800 size) as fast as torchvision's defaults
+(``bench/bench_maskrcnn.py``).
 """
 from __future__ import annotations
 
