@@ -14,6 +14,13 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
 fi
 
 if [ ! -x "$VENV/bin/python" ]; then
+    # torch's CUDA build alone is 5.5 GB: fail now, with the reason, not halfway through pip.
+    need_kb=$((8 * 1024 * 1024))
+    free_kb=$(df -Pk "$(dirname "$VENV")" | awk 'NR == 2 {print $4}')
+    if [ "${free_kb:-0}" -lt "$need_kb" ]; then
+        echo "setup: the venv needs about 8 GB of disk; $(dirname "$VENV") has $((free_kb / 1024)) MB free" >&2
+        exit 1
+    fi
     "$PYTHON" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q -r requirements-dev.txt
