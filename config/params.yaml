@@ -129,6 +129,8 @@
       occluder_fraction: 0.06
       # Share of that ring that must be occluders anywhere: an occluder hiding a whole side of the object leaves no notch. Range [0.0, 1.0].
       occluder_side_fraction: 0.2
+      # Nearer surfaces lower than the object's top (ranking height) by more than this do not count as lying over it: beside a tall or tilted object a neighbour can be nearer than the object's low edge (m). Range [0.0, 1.0].
+      occluder_below_top_m: 0.02
     frames:
       # Robot base frame (REP-105).
       base_frame: "base_link"

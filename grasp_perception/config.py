@@ -211,6 +211,10 @@ class RankingConfig:
     occluder_side_fraction: float = param(
         0.2, 'Share of that ring that must be occluders anywhere: an occluder hiding a '
         'whole side of the object leaves no notch.', min=0.0, max=1.0)
+    occluder_below_top_m: float = param(
+        0.02, "Nearer surfaces lower than the object's top (ranking height) by more than this "
+        'do not count as lying over it: beside a tall or tilted object a neighbour can be '
+        "nearer than the object's low edge (m).", min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ import numpy as np
 
 from .camera import backproject_depth, CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
-from .grasping.filters import check_bin, check_seal, check_tilt, check_workspace, is_occluded
+from .grasping.filters import (can_occlude, check_bin, check_seal, check_tilt, check_workspace,
+                               is_occluded)
 from .grasping.grasp_point import (clearest_pixel, edge_clearance, fallback_grasp_pixels,
                                    fill_small_holes, mask_centroid, skeleton_grasp_point)
 from .grasping.order_statistics import median
@@ -326,10 +327,16 @@ class GraspPipeline:
         if detail:
             return reject(RejectReason.SEAL, detail)
         if cfg.ranking.demote_occluded:  # only ranking needs it
+            def may_occlude(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+                return can_occlude(u, v, depth, intrinsics, cam_to_base, cfg.bin,
+                                   top_z=cand.score,
+                                   below_top_m=cfg.ranking.occluder_below_top_m)
+
             cand.occluded = is_occluded(crop.mask, depth, crop.box,
                                         step_m=cfg.ranking.occluder_step_m,
                                         min_fraction=cfg.ranking.occluder_fraction,
-                                        min_side_fraction=cfg.ranking.occluder_side_fraction)
+                                        min_side_fraction=cfg.ranking.occluder_side_fraction,
+                                        may_occlude=may_occlude)
         return cand
 
     def _score(self, p_base: np.ndarray, valid: np.ndarray, depth: np.ndarray,

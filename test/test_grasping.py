@@ -3,7 +3,8 @@ import cv2
 from grasp_perception.camera import backproject_depth, CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, RankingConfig, SuctionConfig, WorkspaceConfig
 from grasp_perception.grasping.filters import (
-    approach_tilt_deg, check_bin, check_seal, check_tilt, check_workspace, is_occluded)
+    approach_tilt_deg, can_occlude, check_bin, check_seal, check_tilt, check_workspace,
+    is_occluded, wall_distance_m)
 from grasp_perception.grasping.grasp_point import (
     clearest_pixel, edge_clearance, fallback_grasp_pixels, fill_small_holes, mask_centroid,
     skeleton_grasp_point)
@@ -475,6 +476,81 @@ def test_occlusion_needs_a_notch_in_the_outline(lying_over):
     # Counted anywhere on the ring, the neighbour beside it would be an occluder too.
     assert is_occluded(mask, depth, (20, 20, 60, 80), step_m=RankingConfig().occluder_step_m,
                        min_fraction=0.0, min_side_fraction=0.06)
+
+
+DOWN_FROM_80CM = RigidTransform.from_xyz_quat([0.0, 0.0, 0.8], [1.0, 0.0, 0.0, 0.0])
+
+
+def test_bin_walls_are_not_occluders():
+    # Looking straight down from 0.8 m at the default 0.4 x 0.3 m bin: the floor at 0.80 m,
+    # the rim and beyond at 0.65 m, no depth on the walls' inner faces. A box top at
+    # 0.75 m lies against the right wall, its side along the rim.
+    bin_cfg = BinConfig()
+    uu, vv = np.meshgrid(np.arange(640), np.arange(480))
+
+    def wall_distance(z):
+        points = K.backproject(uu.ravel(), vv.ravel(), np.full(uu.size, z))
+        return wall_distance_m(DOWN_FROM_80CM.apply(points), bin_cfg).reshape(480, 640)
+
+    inside, rim = wall_distance(0.8) > 0, wall_distance(0.65) < 0
+    depth = np.where(inside, 0.80, np.where(rim, 0.65, np.nan)).astype(np.float32)
+    right_wall = 320 + int(np.argmax(rim[240, 320:]))
+    mask = np.zeros((480, 640), bool)
+    mask[200:260, right_wall - 50:right_wall] = True
+    depth[mask] = 0.75
+    box = (right_wall - 50, 200, right_wall, 260)
+
+    def may_occlude(u, v, bin_config=bin_cfg):
+        # Only the walls: no surface here is more than 1 m below the box top.
+        return can_occlude(u, v, depth, K, DOWN_FROM_80CM, bin_config, top_z=0.05,
+                           below_top_m=1.0)
+
+    pv, pu = np.nonzero(np.isfinite(depth))
+    free = ~may_occlude(pu, pv)
+    assert free[rim[pv, pu]].all()
+    assert not free[(wall_distance(0.8) > 0.011)[pv, pu]].any()
+    assert may_occlude(pu, pv, BinConfig(enabled=False)).all()
+    cfg = RankingConfig()
+    options = {'step_m': cfg.occluder_step_m, 'min_fraction': cfg.occluder_fraction,
+               'min_side_fraction': cfg.occluder_side_fraction}
+    # The rim, 10 cm nearer, borders a whole side: without the bin known, an occluder.
+    assert is_occluded(mask, depth, box, **options)
+    assert not is_occluded(mask, depth, box, **options, may_occlude=may_occlude)
+    # Something really lying across the box, 3-5 cm from the wall, still counts.
+    depth[190:215, right_wall - 40:right_wall - 25] = 0.70
+    mask[190:215, right_wall - 40:right_wall - 25] = False
+    assert is_occluded(mask, depth, box, **options, may_occlude=may_occlude)
+
+
+@pytest.mark.parametrize('top_z', [0.16, 0.20])
+def test_occluders_lower_than_the_object_top_do_not_count(top_z):
+    # The corner of the test_occlusion_needs_a_notch_in_the_outline object is
+    # covered by a surface 15 cm above the floor. The object's edge there is 10 cm
+    # high; its top, elsewhere, is 16 cm (the surface may lie on it) or 20 cm high
+    # (it is 5 cm lower than the top: a neighbour beside a tilted or tall object).
+    mask, depth = object_on_floor()
+    depth[10:35, 45:75] = 0.65
+    mask[20:35, 45:60] = False
+    k = CameraIntrinsics(fx=100.0, fy=100.0, cx=49.5, cy=49.5, width=100, height=100)
+    below = RankingConfig().occluder_below_top_m
+    calls = []
+
+    def may_occlude(u, v):
+        calls.append(len(u))
+        return can_occlude(u, v, depth, k, DOWN_FROM_80CM, BinConfig(enabled=False),
+                           top_z=top_z, below_top_m=below)
+
+    floor = np.nonzero(depth == np.float32(0.80))
+    assert not may_occlude(floor[1], floor[0]).any()
+    cover = np.nonzero(depth == np.float32(0.65))
+    assert may_occlude(cover[1], cover[0]).all() == (top_z - below <= 0.15)
+    cfg = RankingConfig()
+    calls.clear()
+    occluded = is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+                           min_fraction=cfg.occluder_fraction,
+                           min_side_fraction=cfg.occluder_side_fraction, may_occlude=may_occlude)
+    assert 0 < calls[0] < 150  # asked about the nearer ring pixels only
+    assert occluded is (top_z - below <= 0.15)
 
 
 @pytest.mark.parametrize('n', [1, 2, 7, 200, 201])

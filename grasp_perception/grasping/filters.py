@@ -6,12 +6,14 @@ the measured value when it fails; the pipeline attaches it to the candidate.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import cv2
 import numpy as np
 
 from .order_statistics import percentile
 from .surface_normal import PlaneFit
-from ..camera import backproject_depth, CameraIntrinsics
+from ..camera import backproject_depth, CameraIntrinsics, RigidTransform
 from ..config import BinConfig, SuctionConfig, WorkspaceConfig
 
 
@@ -41,18 +43,80 @@ def check_bin(position_base: np.ndarray, config: BinConfig) -> str | None:
     """Reject grasps on the bin: on or near a wall or the rim, outside it, or on the floor."""
     if not config.enabled:
         return None
+    p = np.asarray(position_base, dtype=np.float64)
+    margin = float(wall_distance_m(p[None], config)[0])
+    height = p[2] - config.center_xyz[2]
+    if margin < config.wall_margin_m:
+        return (f'{margin * 1000:.0f} mm from a bin wall '
+                f'(< {config.wall_margin_m * 1000:.0f})')
+    if height < config.floor_margin_m:
+        return f'{height * 1000:.1f} mm above the bin floor (< {config.floor_margin_m * 1000:.1f})'
+    return None
+
+
+def wall_distance_m(points_base: np.ndarray, config: BinConfig) -> np.ndarray:
+    """
+    Horizontal distance of points inside the bin to its nearest wall.
+
+    Parameters
+    ----------
+    points_base
+        (N, 3) float, base frame, metres.
+    config
+        BinConfig
+
+    Returns
+    -------
+    (N,) float64, metres; negative beyond a wall's inner face (the rim, outside).
+
+    """
     yaw = np.radians(config.yaw_deg)
     c, s = np.cos(yaw), np.sin(yaw)
-    d = np.asarray(position_base, dtype=np.float64) - np.asarray(config.center_xyz)
-    p = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])  # into the bin frame
-    half = 0.5 * np.asarray(config.inner_size[:2])
-    margin = half - np.abs(p[:2])
-    if np.min(margin) < config.wall_margin_m:
-        return (f'{np.min(margin) * 1000:.0f} mm from a bin wall '
-                f'(< {config.wall_margin_m * 1000:.0f})')
-    if p[2] < config.floor_margin_m:
-        return f'{p[2] * 1000:.1f} mm above the bin floor (< {config.floor_margin_m * 1000:.1f})'
-    return None
+    d = np.asarray(points_base, dtype=np.float64)[:, :2] - np.asarray(config.center_xyz[:2])
+    p = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=1)
+    return np.min(0.5 * np.asarray(config.inner_size[:2]) - np.abs(p), axis=1)
+
+
+def can_occlude(u: np.ndarray, v: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics,
+                camera_to_base: RigidTransform, config: BinConfig, *, top_z: float,
+                below_top_m: float, wall_distance: float = 0.01) -> np.ndarray:
+    """
+    Tell which pixels could be a surface lying over an object with its top at ``top_z``.
+
+    Surfaces lower than the object's top by more than ``below_top_m`` cannot (a
+    neighbour beside a tall or tilted object can be nearer the camera than the
+    object's low edge without touching it), nor can the bin's walls and rim,
+    which are not objects.
+
+    Parameters
+    ----------
+    u, v
+        (N,) int pixel coordinates with valid depth.
+    depth
+        (H, W) float32, metres, NaN = invalid.
+    intrinsics
+        CameraIntrinsics
+    camera_to_base
+        Camera optical frame to base frame.
+    config
+        BinConfig; its walls count only when it is enabled.
+    top_z
+        The object's top, base frame (m).
+    below_top_m
+        Surfaces lower than ``top_z - below_top_m`` cannot occlude (m).
+    wall_distance
+        Points nearer than this to a wall's inner face count as the wall (m).
+
+    Returns
+    -------
+    (N,) bool
+
+    """
+    base = camera_to_base.apply(intrinsics.backproject(u, v, depth[v, u]))
+    ok = base[:, 2] >= top_z - below_top_m
+    if config.enabled:
+        ok &= wall_distance_m(base, config) >= wall_distance
+    return ok
 
 
 def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
@@ -118,7 +182,9 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
 
 
 def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, int], *,
-                step_m: float, min_fraction: float, min_side_fraction: float = 1.0) -> bool:
+                step_m: float, min_fraction: float, min_side_fraction: float = 1.0,
+                may_occlude: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+                ) -> bool:
     """
     Tell whether something lies over the object: nearer surfaces just outside its mask.
 
@@ -147,6 +213,10 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
         Share of the voting ring pixels that must be occluders inside the hull.
     min_side_fraction
         Share of the voting ring pixels, anywhere, that must be occluders.
+    may_occlude : callable, optional
+        ``may_occlude(u, v)`` tells which nearer pixels (int arrays, full-frame
+        coordinates) could lie over the object (:func:`can_occlude`); the others
+        vote as free.
 
     """
     h, w = mask.shape
@@ -165,10 +235,17 @@ def is_occluded(mask: np.ndarray, depth: np.ndarray, box: tuple[int, int, int, i
         return False
     over = voting & (d < nearest_inside - step_m)
     n_over = int(np.count_nonzero(over))
-    if n_over > min_side_fraction * n_voting:
-        return True
     if n_over <= min_fraction * n_voting:
         return False
+    if may_occlude is not None:  # only for the few nearer pixels
+        vv, uu = np.nonzero(over)
+        free = ~np.asarray(may_occlude(uu + x0, vv + y0), dtype=bool)
+        over[vv[free], uu[free]] = False
+        n_over -= int(np.count_nonzero(free))
+        if n_over <= min_fraction * n_voting:
+            return False
+    if n_over > min_side_fraction * n_voting:
+        return True
     contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     hull = np.zeros_like(m8)
     cv2.fillConvexPoly(hull, cv2.convexHull(np.concatenate(contours)), 1)
