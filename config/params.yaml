@@ -102,9 +102,9 @@
       # Grasp pixels closer than this to the mask boundary are rejected; 0 uses the suction cup radius. Range [0.0, 500.0].
       min_edge_distance_px: 0.0
       # Extra clearance (pixels) beyond the cup radius kept from the mask edge, for masks that bleed by a pixel. Range [0.0, 50.0].
-      edge_margin_px: 1.5
+      edge_margin_px: 1.25
       # Extra clearance (pixels) beyond the cup radius for the retry at the mask's widest spot, when the first grasp pixel is too near the edge: a mask that bled is widest where it bled. Range [0.0, 50.0].
-      widest_edge_margin_px: 2.5
+      widest_edge_margin_px: 2.0
       # Seed of the Theil-Sen subset sampling (reproducible output). Range [0, 2147483647].
       seed: 0
     suction:

@@ -165,10 +165,10 @@ class GraspConfig:
         0.0, 'Grasp pixels closer than this to the mask boundary are rejected; 0 uses the '
         'suction cup radius.', min=0.0, max=500.0)
     edge_margin_px: float = param(
-        1.5, 'Extra clearance (pixels) beyond the cup radius kept from the mask edge, for '
+        1.25, 'Extra clearance (pixels) beyond the cup radius kept from the mask edge, for '
         'masks that bleed by a pixel.', min=0.0, max=50.0)
     widest_edge_margin_px: float = param(
-        2.5, "Extra clearance (pixels) beyond the cup radius for the retry at the mask's "
+        2.0, "Extra clearance (pixels) beyond the cup radius for the retry at the mask's "
         'widest spot, when the first grasp pixel is too near the edge: a mask that bled is '
         'widest where it bled.', min=0.0, max=50.0)
     seed: int = param(0, 'Seed of the Theil-Sen subset sampling (reproducible output).',
