@@ -438,12 +438,22 @@ def object_on_floor() -> tuple[np.ndarray, np.ndarray]:
     return mask, depth
 
 
-def occluded_by_default(mask: np.ndarray, depth: np.ndarray) -> bool:
-    """Run is_occluded with the default ranking parameters on a mask inside (20, 20, 60, 80)."""
+def corner_covered() -> tuple[np.ndarray, np.ndarray]:
+    """:func:`object_on_floor` with its top-right corner under a surface at 0.65 m."""
+    mask, depth = object_on_floor()
+    depth[10:35, 45:75] = 0.65
+    mask[20:35, 45:60] = False
+    return mask, depth
+
+
+def occluded_by_default(mask: np.ndarray, depth: np.ndarray,
+                        box: tuple[int, int, int, int] = (20, 20, 60, 80), *,
+                        may_occlude=None) -> bool:
+    """Run is_occluded with the default ranking parameters on a mask inside ``box``."""
     cfg = RankingConfig()
-    return is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
+    return is_occluded(mask, depth, box, step_m=cfg.occluder_step_m,
                        min_fraction=cfg.occluder_fraction,
-                       min_side_fraction=cfg.occluder_side_fraction)
+                       min_side_fraction=cfg.occluder_side_fraction, may_occlude=may_occlude)
 
 
 @pytest.mark.parametrize('occluder', [True, False])
@@ -466,11 +476,10 @@ def test_occlusion_needs_a_notch_in_the_outline(lying_over):
     # An object at 0.70 m with something 50 mm nearer at its top-right: lying over
     # its corner (the mask loses the corner: a notch), or standing beside it
     # (the mask stays a rectangle). Both border ~15% of the ring.
-    mask, depth = object_on_floor()
     if lying_over:
-        depth[10:35, 45:75] = 0.65
-        mask[20:35, 45:60] = False
+        mask, depth = corner_covered()
     else:
+        mask, depth = object_on_floor()
         depth[10:35, 60:75] = 0.65
     assert occluded_by_default(mask, depth) is lying_over
     # Counted anywhere on the ring, the neighbour beside it would be an occluder too.
@@ -510,27 +519,22 @@ def test_bin_walls_are_not_occluders():
     assert free[rim[pv, pu]].all()
     assert not free[(wall_distance(0.8) > 0.011)[pv, pu]].any()
     assert may_occlude(pu, pv, BinConfig(enabled=False)).all()
-    cfg = RankingConfig()
-    options = {'step_m': cfg.occluder_step_m, 'min_fraction': cfg.occluder_fraction,
-               'min_side_fraction': cfg.occluder_side_fraction}
     # The rim, 10 cm nearer, borders a whole side: without the bin known, an occluder.
-    assert is_occluded(mask, depth, box, **options)
-    assert not is_occluded(mask, depth, box, **options, may_occlude=may_occlude)
+    assert occluded_by_default(mask, depth, box)
+    assert not occluded_by_default(mask, depth, box, may_occlude=may_occlude)
     # Something really lying across the box, 3-5 cm from the wall, still counts.
     depth[190:215, right_wall - 40:right_wall - 25] = 0.70
     mask[190:215, right_wall - 40:right_wall - 25] = False
-    assert is_occluded(mask, depth, box, **options, may_occlude=may_occlude)
+    assert occluded_by_default(mask, depth, box, may_occlude=may_occlude)
 
 
 @pytest.mark.parametrize('top_z', [0.16, 0.20])
 def test_occluders_lower_than_the_object_top_do_not_count(top_z):
-    # The corner of the test_occlusion_needs_a_notch_in_the_outline object is
-    # covered by a surface 15 cm above the floor. The object's edge there is 10 cm
-    # high; its top, elsewhere, is 16 cm (the surface may lie on it) or 20 cm high
-    # (it is 5 cm lower than the top: a neighbour beside a tilted or tall object).
-    mask, depth = object_on_floor()
-    depth[10:35, 45:75] = 0.65
-    mask[20:35, 45:60] = False
+    # The corner_covered object: its corner lies under a surface 15 cm above the
+    # floor. The object's edge there is 10 cm high; its top, elsewhere, is 16 cm
+    # (the surface may lie on it) or 20 cm high (it is 5 cm lower than the top: a
+    # neighbour beside a tilted or tall object).
+    mask, depth = corner_covered()
     k = CameraIntrinsics(fx=100.0, fy=100.0, cx=49.5, cy=49.5, width=100, height=100)
     below = RankingConfig().occluder_below_top_m
     calls = []
@@ -544,11 +548,8 @@ def test_occluders_lower_than_the_object_top_do_not_count(top_z):
     assert not may_occlude(floor[1], floor[0]).any()
     cover = np.nonzero(depth == np.float32(0.65))
     assert may_occlude(cover[1], cover[0]).all() == (top_z - below <= 0.15)
-    cfg = RankingConfig()
     calls.clear()
-    occluded = is_occluded(mask, depth, (20, 20, 60, 80), step_m=cfg.occluder_step_m,
-                           min_fraction=cfg.occluder_fraction,
-                           min_side_fraction=cfg.occluder_side_fraction, may_occlude=may_occlude)
+    occluded = occluded_by_default(mask, depth, may_occlude=may_occlude)
     assert 0 < calls[0] < 150  # asked about the nearer ring pixels only
     assert occluded is (top_z - below <= 0.15)
 
