@@ -107,7 +107,8 @@ def main() -> int:
     from geometry_msgs.msg import PoseStamped
 
     from grasp_perception.ros.replay import BagPlayer
-    from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
+    from grasp_perception.ros.testing import (Client, node_command, node_diagnostics,
+                                              private_domain_id, Proc)
 
     work = Path(tempfile.mkdtemp(prefix='bench_node_'))
     scenes = make_bag(work / 'bag', args.scenes, args.seed, args.rate)
@@ -145,11 +146,7 @@ def main() -> int:
         stop.set()
         thread.join(timeout=5)
         time.sleep(1.5)  # the last diagnostics
-        diag = {}
-        for msg in client.messages('/diagnostics'):
-            for status in msg.status:
-                if status.name.startswith('grasp_perception_node'):
-                    diag = {kv.key: kv.value for kv in status.values}
+        diag = node_diagnostics(client)
         frames_sent = player.published // 3
         player.close()
     finally:

@@ -165,8 +165,12 @@
       sync_slop_s: 0.02
       # Unpaired images kept per stream by the synchroniser. Range [1, 1000].
       sync_queue_size: 10
-      # How long ~/compute_grasp waits for a frame when none has arrived yet (s). Range [0.0, 60.0].
+      # How long ~/compute_grasp waits for a frame no older than node.service_max_age_s (s). Range [0.0, 60.0].
       service_timeout_s: 2.0
+      # ~/compute_grasp answers only on a frame that arrived at most this long ago; 0 = any age (s). Range [0.0, 3600.0].
+      service_max_age_s: 1.0
+      # /diagnostics turns ERROR when frames wait this long without one being processed, and STALE when no frame has arrived for this long after the first (s). Range [0.5, 3600.0].
+      stall_timeout_s: 10.0
       # Period of the /diagnostics status (s). Range [0.05, 60.0].
       diagnostics_period_s: 1.0
       # Shortest interval between two logs of the same per-frame problem (s). Range [0.0, 3600.0].

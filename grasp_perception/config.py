@@ -262,8 +262,16 @@ class NodeConfig:
                                'paired into one frame (s).', min=0.0, max=1.0)
     sync_queue_size: int = param(10, 'Unpaired images kept per stream by the synchroniser.',
                                  min=1, max=1000)
-    service_timeout_s: float = param(2.0, 'How long ~/compute_grasp waits for a frame when '
-                                     'none has arrived yet (s).', min=0.0, max=60.0)
+    service_timeout_s: float = param(2.0, 'How long ~/compute_grasp waits for a frame no '
+                                     'older than node.service_max_age_s (s).',
+                                     min=0.0, max=60.0)
+    service_max_age_s: float = param(1.0, '~/compute_grasp answers only on a frame that '
+                                     'arrived at most this long ago; 0 = any age (s).',
+                                     min=0.0, max=3600.0)
+    stall_timeout_s: float = param(10.0, '/diagnostics turns ERROR when frames wait this long '
+                                   'without one being processed, and STALE when no frame has '
+                                   'arrived for this long after the first (s).',
+                                   min=0.5, max=3600.0)
     diagnostics_period_s: float = param(1.0, 'Period of the /diagnostics status (s).',
                                         min=0.05, max=60.0)
     log_throttle_s: float = param(5.0, 'Shortest interval between two logs of the same '
@@ -289,9 +297,28 @@ class PipelineConfig:
         if np.any(lo >= hi):
             raise ValueError(
                 f'workspace.min_xyz {list(lo)} must be below workspace.max_xyz {list(hi)}')
-        if np.linalg.norm(self.frames.camera_to_base_quat) < 1e-6:
+        quat_norm = float(np.linalg.norm(self.frames.camera_to_base_quat))
+        if quat_norm < 1e-6:
             raise ValueError(
                 f'frames.camera_to_base_quat {list(self.frames.camera_to_base_quat)} is zero')
+        if abs(quat_norm - 1.0) > 1e-3:
+            # Normalising silently would hide a typo (a swapped w, a missing minus sign).
+            raise ValueError(
+                f'frames.camera_to_base_quat {list(self.frames.camera_to_base_quat)} is not a '
+                f'unit quaternion (norm {quat_norm:.4f})')
+        frames = self.frames
+        if frames.target_frame not in ('', frames.base_frame):
+            raise ValueError(
+                f'frames.target_frame={frames.target_frame!r} cannot be resolved: poses are '
+                f'published in frames.base_frame ({frames.base_frame!r}) or, when '
+                'target_frame is empty, in the camera frame')
+        seg = self.segmentation
+        if seg.sam.enabled and seg.segmenter != 'maskrcnn':
+            raise ValueError('segmentation.sam.enabled needs segmentation.segmenter: maskrcnn '
+                             f'(SAM is prompted with its boxes), not {seg.segmenter!r}')
+        if seg.sam.enabled and not seg.sam.checkpoint:
+            raise ValueError('segmentation.sam.enabled is true but segmentation.sam.checkpoint '
+                             'is empty')
 
     # -- flat views used by the ROS node and the YAML file --------------------------
     def to_flat(self) -> dict[str, Any]:

@@ -1,4 +1,6 @@
 """Message <-> numpy conversions of the node: encodings, step, endianness, poses, markers."""
+import struct
+
 from geometry_msgs.msg import PoseArray, PoseStamped
 from grasp_perception.camera import CameraIntrinsics, RigidTransform
 from grasp_perception.ros import conversions as conv
@@ -163,3 +165,19 @@ def test_overlay_marks_grasps_and_masks():
     assert out.shape == rgb.shape and out.dtype == np.uint8
     assert out[30, 45].any() and not out[38, 2].any()  # mask tinted, background kept
     assert out[20, 30 - 6].tolist() == [0, 255, 0]  # the best grasp's green ring
+
+
+def test_a_stamp_with_nanoseconds_past_a_second_is_refused():
+    raw = bytearray(serialize_message(Header()))
+    struct.pack_into('<iI', raw, 4, 5, 0xFFFFFFFF)
+    with pytest.raises(ValueError, match='nanosec=4294967295 is not below 1e9'):
+        conv.header_stamp_ns(bytes(raw))
+    struct.pack_into('<iI', raw, 4, 5, 999_999_999)
+    assert conv.header_stamp_ns(bytes(raw)) == 5_999_999_999
+
+
+def test_encodings_in_errors_are_cut_short():
+    msg = Image(height=2, width=2, step=6, encoding='x' * 5000, data=bytes(12))
+    with pytest.raises(ValueError) as err:
+        conv.image_to_rgb(msg)
+    assert len(str(err.value)) < 200 and '(5000 chars)' in str(err.value)

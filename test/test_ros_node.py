@@ -11,6 +11,7 @@ frame are only right when the params file is honoured.
 import json
 import subprocess
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -49,7 +50,9 @@ def data(tmp_path_factory):
                        gt_normals=s.normals)
               for i, s in enumerate(scenes)]
     write_rgbd_bag(out / 'bag', frames)
-    config = PipelineConfig().replace(scenes[0].config_overrides())
+    # The service is asked after the (short) bag has ended: any frame age will do.
+    config = PipelineConfig().replace({**scenes[0].config_overrides(),
+                                       'node.service_max_age_s': 0.0})
     # params_yaml() writes '/**/grasp_perception_node:', which rcl applies to the node
     # in /camera too (a bare 'grasp_perception_node:' only matches the root namespace).
     (out / 'params.yaml').write_text(params_yaml(config))
@@ -179,11 +182,12 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
             assert markers.markers[0].action == markers.markers[0].DELETEALL
             assert len(arrows) == len(offline[stamp_ns(markers.markers[0])]['grasps'])
 
-        # The service works on the newest frame (the bag's last) and publishes it too.
+        # The service answers on the newest frame (the bag's last), whose result the
+        # worker has published already: it is shared, not computed again.
         service = client.node.create_client(Trigger, '/camera/grasp_perception_node/'
                                             'compute_grasp')
         assert service.wait_for_service(timeout_sec=10)
-        before = len(client.messages(topic))
+        processed = node_diagnostics(client)['frames_processed']
         answer = client.call(service, Trigger.Request())
         assert answer.success, answer.message
         result = json.loads(answer.message)
@@ -194,8 +198,8 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
         for got, want in zip(result['grasps'], ranked):
             np.testing.assert_allclose(got['position'], want['position'], atol=1e-6)
             np.testing.assert_allclose(got['quaternion'], want['orientation'], atol=1e-6)
-        wait_until(lambda: len(client.messages(topic)) > before, timeout=10,
-                   what='the service to publish', procs=[node])
+        time.sleep(2.5)  # two diagnostics periods
+        assert node_diagnostics(client)['frames_processed'] == processed
         published = client.messages(topic)[-1]
         assert stamp_ns(published) == last
         np.testing.assert_allclose(pose_arrays(published)[0], result['grasps'][0]['position'],

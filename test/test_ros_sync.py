@@ -1,7 +1,7 @@
 """Approximate-time pairing of colour and depth, and the newest-frame slot (no ROS)."""
 import threading
 
-from grasp_perception.ros.sync import ApproximateTimeSync, LatestSlot
+from grasp_perception.ros.sync import ApproximateTimeSync, LatestSlot, SharedResults
 import pytest
 
 MS = 1_000_000
@@ -87,3 +87,37 @@ def test_slot_wakes_a_waiting_consumer_and_closes():
     slot.close()
     waiter.join(timeout=5)
     assert not waiter.is_alive() and got[-1] is None
+
+
+def test_messages_that_can_no_longer_pair_are_dropped_at_once():
+    sync = ApproximateTimeSync(slop_ns=10, queue_size=10)
+    for stamp in (100, 200, 300):
+        assert sync.add('color', stamp, f'c{stamp}') is None
+    # A depth image at 500: colour 100-300 can never pair (depth stamps only grow).
+    assert sync.add('depth', 500, 'd500') is None
+    assert sync.stats.dropped == 3 and len(sync._queues['color']) == 0
+    assert sync.add('color', 505, 'c505') == (505, 'c505', 'd500')
+
+
+def test_shared_results_compute_once_and_wake_waiters():
+    results = SharedResults()
+    assert results.begin(1) and not results.begin(1)  # second caller shares
+    got = []
+    waiter = threading.Thread(target=lambda: got.append(results.wait(1, timeout=5)))
+    waiter.start()
+    results.finish(1, 'one')
+    waiter.join(timeout=5)
+    assert got == ['one'] and results.latest() == (1, 'one')
+    assert not results.begin(0)  # an older frame than a finished one: superseded
+    assert results.wait(0, timeout=0) == 'one'
+    assert results.wait(2, timeout=0) is None  # nobody computes 2
+    assert results.begin(2)
+
+
+def test_slot_claim_takes_only_the_untaken_newest():
+    slot = LatestSlot()
+    slot.put('a')
+    assert slot.claim('a') and not slot.claim('a')
+    assert slot.take(timeout=0.01) is None  # claimed: the worker does not get it
+    slot.put('b')
+    assert not slot.claim('a') and slot.take(timeout=0.01) == 'b'

@@ -49,6 +49,9 @@ def header_stamp_ns(data: bytes) -> int:
     if len(data) < 12:
         raise ValueError(f'serialised message of {len(data)} bytes has no header')
     sec, nanosec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
+    if nanosec >= 1_000_000_000:
+        # Echoing it would publish an invalid stamp; a driver bug, not a time.
+        raise ValueError(f'header stamp nanosec={nanosec} is not below 1e9')
     return sec * 1_000_000_000 + nanosec
 
 
@@ -62,6 +65,14 @@ def with_header_stamp(data: bytes, stamp_ns: int) -> bytes:
     struct.pack_into('<iI' if data[1] & 1 else '>iI', buf, 4, stamp_ns // 1_000_000_000,
                      stamp_ns % 1_000_000_000)
     return bytes(buf)
+
+
+def quoted(text: str, limit: int = 40) -> str:
+    """``repr`` of an input string, cut to ``limit`` characters (it may be anything)."""
+    text = str(text)
+    if len(text) <= limit:
+        return repr(text)
+    return repr(text[:limit]) + f'... ({len(text)} chars)'
 
 
 def image_array(msg: Image, dtype: type, channels: int) -> np.ndarray:
@@ -86,19 +97,19 @@ def image_array(msg: Image, dtype: type, channels: int) -> np.ndarray:
     """
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     if height <= 0 or width <= 0:
-        raise ValueError(f'image {msg.encoding!r} has size {width}x{height}')
+        raise ValueError(f'image {quoted(msg.encoding)} has size {width}x{height}')
     item = np.dtype(dtype).newbyteorder('>' if msg.is_bigendian else '<')
     row_bytes = width * channels * item.itemsize
     if step < row_bytes:
         raise ValueError(
-            f'image {msg.encoding!r} {width}x{height} has step {step} < {row_bytes} bytes '
+            f'image {quoted(msg.encoding)} {width}x{height} has step {step} < {row_bytes} bytes '
             'per row')
     data = np.frombuffer(msg.data, dtype=np.uint8)
     # The last row needs no padding after it.
     needed = step * (height - 1) + row_bytes
     if data.size < needed:
         raise ValueError(
-            f'image {msg.encoding!r} {width}x{height} step {step} needs {needed} bytes, '
+            f'image {quoted(msg.encoding)} {width}x{height} step {step} needs {needed} bytes, '
             f'data has {data.size}')
     rows = np.lib.stride_tricks.as_strided(data, shape=(height, row_bytes),
                                            strides=(step, 1), writeable=False)
@@ -121,7 +132,7 @@ def image_to_rgb(msg: Image) -> np.ndarray:
     spec = COLOR_ENCODINGS.get(msg.encoding)
     if spec is None:
         raise ValueError(
-            f'unsupported colour encoding {msg.encoding!r} (expected one of '
+            f'unsupported colour encoding {quoted(msg.encoding)} (expected one of '
             f'{", ".join(COLOR_ENCODINGS)})')
     channels, dtype, order = spec
     arr = image_array(msg, dtype, channels)
@@ -142,7 +153,7 @@ def image_to_depth(msg: Image) -> np.ndarray:
     spec = DEPTH_ENCODINGS.get(msg.encoding)
     if spec is None:
         raise ValueError(
-            f'unsupported depth encoding {msg.encoding!r} (expected one of '
+            f'unsupported depth encoding {quoted(msg.encoding)} (expected one of '
             f'{", ".join(DEPTH_ENCODINGS)})')
     dtype, scale = spec
     raw = image_array(msg, dtype, 1)

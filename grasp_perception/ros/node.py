@@ -10,24 +10,33 @@ Publications (reliable): ``~/grasp_pose``, ``~/grasp_poses``, ``~/markers``,
 Threading: subscription callbacks only pair colour with depth (by header stamp) and
 store the newest pair; a worker thread decodes and runs the pipeline, so a slow
 frame drops older ones (counted) instead of queueing them. Images are subscribed
-raw (serialised) so frames that are dropped are never deserialised.
+raw (serialised) so frames that are dropped are never deserialised. The worker
+survives any exception (counted, reported as ERROR on /diagnostics) and a watchdog
+in the diagnostics timer restarts it should it ever end. Service calls share the
+result of the frame being processed instead of queueing behind each other.
 """
 from __future__ import annotations
 
 from collections import Counter, deque
 from dataclasses import dataclass
+import difflib
+import itertools
 import json
+from pathlib import Path
 import re
 import sys
 import threading
 import time
+import traceback
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseArray, PoseStamped
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -40,7 +49,7 @@ from visualization_msgs.msg import MarkerArray
 
 from . import conversions as conv
 from .params import config_value, descriptor, ros_value
-from .sync import ApproximateTimeSync, LatestSlot
+from .sync import ApproximateTimeSync, LatestSlot, SharedResults
 from ..config import from_flat, leaf_specs, PipelineConfig
 from ..pipeline import GraspPipeline
 from ..types import PipelineResult
@@ -49,6 +58,12 @@ NODE_NAME = 'grasp_perception_node'
 COLOR_TOPIC = 'color/image_raw'
 DEPTH_TOPIC = 'aligned_depth_to_color/image_raw'
 INFO_TOPIC = 'color/camera_info'
+#: Parameters rclpy declares itself, and prefixes of those it reads from overrides.
+_BUILTIN_PARAMS = ('use_sim_time', 'start_type_description_service')
+_BUILTIN_PREFIXES = ('qos_overrides.',)
+#: Longest a service call waits for a frame someone else is processing (s).
+_RESULT_WAIT_S = 60.0
+_LOG_MESSAGE_CHARS = 300
 
 
 class StartupError(RuntimeError):
@@ -63,6 +78,9 @@ class RawFrame:
     color: bytes
     depth: bytes
     received_ns: int
+    #: Arrival order (stamps may jump back when a bag loops).
+    seq: int
+    received_mono: float
 
 
 @dataclass
@@ -74,17 +92,34 @@ class Outcome:
     result: PipelineResult | None = None
     target: str = 'base'
     error: str | None = None
+    #: ``bad_frame`` (the input's fault) or ``internal`` (the node's), with ``error``.
+    kind: str = ''
 
 
 class _Throttle:
-    """Per-kind log throttling: the same problem is logged at most once per period."""
+    """
+    Per-kind log throttling: the same problem is logged at most once per period.
 
-    def __init__(self) -> None:
+    The kind is the message with its numbers and quoted values blanked, so frames
+    that differ only in a size or an encoding name share one kind; at most
+    ``max_kinds`` kinds are tracked, the rest share one, so input that makes up new
+    texts cannot flood the log.
+    """
+
+    def __init__(self, max_kinds: int = 64) -> None:
         self._last: dict[str, float] = {}
         self._suppressed: Counter = Counter()
+        self._max_kinds = max_kinds
+
+    @staticmethod
+    def kind(message: str) -> str:
+        key = re.sub(r"'[^']*'(\.\.\. \(\d+ chars\))?", "'?'", message)
+        return re.sub(r'-?\d[\d.e+-]*', '#', key)[:120]
 
     def check(self, message: str, period_s: float) -> tuple[bool, int]:
-        key = re.sub(r'-?\d[\d.e+-]*', '#', message)
+        key = self.kind(message)
+        if key not in self._last and len(self._last) >= self._max_kinds:
+            key = '<other>'
         now = time.monotonic()
         if now - self._last.get(key, -np.inf) >= period_s:
             self._last[key] = now
@@ -93,12 +128,28 @@ class _Throttle:
         return False, 0
 
 
+def _deserialize(raw: bytes, msg_type: type) -> Any:
+    """Deserialise a CDR message; ValueError when the bytes are not one."""
+    try:
+        return deserialize_message(raw, msg_type)
+    except Exception as exc:  # noqa: B902 - rclpy raises several types for bad CDR
+        raise ValueError(f'{len(raw)} bytes do not deserialise as {msg_type.__name__} '
+                         f'({type(exc).__name__})') from None
+
+
+def _clip(text: str, limit: int = _LOG_MESSAGE_CHARS) -> str:
+    """One printable line of at most ``limit`` characters (messages quote input)."""
+    text = ''.join(c if c.isprintable() else '?' for c in str(text))
+    return text if len(text) <= limit else text[:limit] + f'... ({len(text)} chars)'
+
+
 class GraspPerceptionNode(Node):
     """The grasp perception node; every PipelineConfig leaf is a declared parameter."""
 
     def __init__(self, *, node_name: str = NODE_NAME, **kwargs) -> None:
         """Declare the parameters, build the pipeline, start the worker thread."""
-        super().__init__(node_name, **kwargs)
+        # Undeclared names reach the parameter callback, which rejects them by name.
+        super().__init__(node_name, allow_undeclared_parameters=True, **kwargs)
         self._specs = {name: (default, meta) for name, default, meta in leaf_specs()}
         self.config = self._declare_parameters()
         try:
@@ -112,14 +163,22 @@ class GraspPerceptionNode(Node):
         self._sync = ApproximateTimeSync(slop_ns=int(node_cfg.sync_slop_s * 1e9),
                                          queue_size=node_cfg.sync_queue_size)
         self._slot: LatestSlot[RawFrame] = LatestSlot()
+        self._results: SharedResults[Outcome] = SharedResults()
+        self._seq = itertools.count()
         self._info: CameraInfo | None = None
         self._info_ready = threading.Event()
+        self._pending: tuple[dict, PipelineConfig, GraspPipeline] | None = None
         self._counts: Counter = Counter()
-        self._processed = 0
-        self._bad_frames = 0
-        self._no_grasp = 0
+        # Every received frame ends in exactly one of: processed, bad, internal error,
+        # dropped (replaced before it was taken) or superseded (a newer one was done first).
+        self._stats: Counter = Counter()
         self._last_error = ''
         self._last_error_time = 0.0
+        self._last_internal = ''
+        self._last_internal_time = 0.0
+        # Arrival of the oldest frame not followed by a processed one (the watchdog's clock).
+        self._waiting_since: float | None = None
+        self._last_received = 0.0
         self._camera_frame = ''
         # (monotonic s, latency, processing, pipeline, overhead, total ms) per frame
         self._recent: deque = deque(maxlen=200)
@@ -133,8 +192,10 @@ class GraspPerceptionNode(Node):
             self.create_subscription(Image, DEPTH_TOPIC, self._on_depth,
                                      qos_profile_sensor_data, callback_group=sensors,
                                      raw=True),
+            # Raw too: a message that does not deserialise must not reach the executor.
             self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info,
-                                     qos_profile_sensor_data, callback_group=sensors),
+                                     qos_profile_sensor_data, callback_group=sensors,
+                                     raw=True),
         ]
         out_qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._pose_pub = self.create_publisher(PoseStamped, '~/grasp_pose', out_qos)
@@ -142,16 +203,18 @@ class GraspPerceptionNode(Node):
         self._markers_pub = self.create_publisher(MarkerArray, '~/markers', out_qos)
         self._debug_pub = self.create_publisher(Image, '~/debug_image', out_qos)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', out_qos)
+        # Reentrant: concurrent callers wait on one computation instead of on each other.
         self._service = self.create_service(
             Trigger, '~/compute_grasp', self._on_compute_grasp,
-            callback_group=MutuallyExclusiveCallbackGroup())
+            callback_group=ReentrantCallbackGroup())
         self._diag_timer = self.create_timer(node_cfg.diagnostics_period_s,
                                              self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
 
         self._stop = threading.Event()
-        self._worker = threading.Thread(target=self._work, name='grasp_worker', daemon=True)
-        self._worker.start()
+        self._worker = self._start_worker()
+        self._warn_unknown_overrides()
         self.get_logger().info(
             f'ready: mode={node_cfg.mode}, segmenter={self.config.segmentation.segmenter}, '
             f'inputs {self._topic(COLOR_TOPIC)}, {self._topic(DEPTH_TOPIC)}, '
@@ -175,6 +238,19 @@ class GraspPerceptionNode(Node):
             raise StartupError(str(exc)) from exc
         return config
 
+    def _unknown_reason(self, name: str) -> str:
+        close = difflib.get_close_matches(name, list(self._specs), n=1)
+        hint = f' (did you mean {close[0]}?)' if close else ''
+        return f'unknown parameter {_clip(name, 80)}{hint}'
+
+    def _warn_unknown_overrides(self) -> None:
+        """Name the params-file keys this node does not have (rcl ignores them silently)."""
+        for name in sorted(self._parameter_overrides):
+            if (name in self._specs or name in _BUILTIN_PARAMS
+                    or name.startswith(_BUILTIN_PREFIXES)):
+                continue
+            self.get_logger().warning(f'{self._unknown_reason(name)}: ignored')
+
     def _check_config(self, config: PipelineConfig) -> None:
         """Node-level checks beyond the config's own validation."""
         target = config.frames.target_frame
@@ -196,6 +272,13 @@ class GraspPerceptionNode(Node):
         return pipeline
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
+        """Validate a request as a whole (weights loaded); the post-set callback applies it."""
+        self._pending = None
+        unknown = [p.name for p in params
+                   if p.name not in self._specs and p.name not in _BUILTIN_PARAMS]
+        if unknown:
+            return SetParametersResult(successful=False,
+                                       reason='; '.join(map(self._unknown_reason, unknown)))
         updates = {p.name: config_value(p.value) for p in params if p.name in self._specs}
         if not updates:
             return SetParametersResult(successful=True)
@@ -203,17 +286,28 @@ class GraspPerceptionNode(Node):
             config = self.config.replace(updates)
             self._check_config(config)
             pipeline = self._build_pipeline(config, self._pipeline)
-        except ValueError as exc:
-            self.get_logger().warn(f'rejected parameters {sorted(updates)}: {exc}')
-            return SetParametersResult(successful=False, reason=str(exc))
-        except Exception as exc:  # a segmenter that fails to build: keep the old one
-            reason = f'{type(exc).__name__}: {exc}'
-            self.get_logger().error(f'rejected parameters {sorted(updates)}: {reason}')
+        except Exception as exc:  # a bad value, or a segmenter that fails to build
+            reason = str(exc) if isinstance(exc, ValueError) else f'{type(exc).__name__}: {exc}'
+            if any(k.startswith('segmentation.') for k in updates) and len(updates) == 1:
+                reason += (' (to change the segmenter and its weights together, set them in '
+                           'one set_parameters_atomically request)')
+            self.get_logger().warning(f'rejected parameters {sorted(updates)}: {reason}')
             return SetParametersResult(successful=False, reason=reason)
+        self._pending = (updates, config, pipeline)
+        return SetParametersResult(successful=True)
+
+    def _on_parameters_set(self, params: list) -> None:
+        """Apply what :meth:`_on_set_parameters` validated."""
+        if self._pending is None:
+            return
+        updates, config, pipeline = self._pending
+        self._pending = None
         old_node = self.config.node
         with self._model_lock:
             self.config, self._pipeline = config, pipeline
         node_cfg = config.node
+        if node_cfg.mode != old_node.mode:
+            self._waiting_since = None  # frames waited for a call, not for the worker
         if (node_cfg.sync_slop_s, node_cfg.sync_queue_size) != (
                 old_node.sync_slop_s, old_node.sync_queue_size):
             self._sync.configure(slop_ns=int(node_cfg.sync_slop_s * 1e9),
@@ -225,7 +319,6 @@ class GraspPerceptionNode(Node):
                                                  self._publish_diagnostics)
         self.get_logger().info(
             'parameters set: ' + ', '.join(f'{k}={v!r}' for k, v in sorted(updates.items())))
-        return SetParametersResult(successful=True)
 
     # -- inputs (callbacks only pair and store) ---------------------------------------
     def _on_color(self, raw: bytes) -> None:
@@ -240,37 +333,78 @@ class GraspPerceptionNode(Node):
         try:
             stamp = conv.header_stamp_ns(raw)
         except ValueError as exc:
-            self._report_bad(f'{stream} image: {exc}')
+            self._report_bad(f'{stream} image: {exc}', frame=False)
             return
         pair = self._sync.add(stream, stamp, raw)
         if pair is not None:
-            self._slot.put(RawFrame(pair[0], pair[1], pair[2], time.time_ns()))
+            now = time.monotonic()
+            self._last_received = now
+            if self._waiting_since is None:
+                self._waiting_since = now
+            self._slot.put(RawFrame(pair[0], pair[1], pair[2], time.time_ns(),
+                                    next(self._seq), now))
         self._callback_s.append(time.perf_counter() - t0)
 
-    def _on_info(self, msg: CameraInfo) -> None:
+    def _on_info(self, raw: bytes) -> None:
         self._counts['info'] += 1
+        try:
+            msg = _deserialize(raw, CameraInfo)
+        except ValueError as exc:
+            self._report_bad(f'camera_info: {exc}', frame=False)
+            return
         self._info = msg
         self._info_ready.set()
 
     # -- processing -------------------------------------------------------------------
+    def _start_worker(self) -> threading.Thread:
+        worker = threading.Thread(target=self._work, name='grasp_worker', daemon=True)
+        worker.start()
+        return worker
+
     def _work(self) -> None:
         while not self._stop.is_set():
-            frame = self._slot.take(timeout=0.2)
-            if frame is None or self.config.node.mode != 'continuous':
-                continue
             try:
-                self._process_and_publish(frame)
-            except Exception as exc:  # never let the worker die; say what happened
-                self._report_bad(f'internal error: {type(exc).__name__}: {exc}')
+                if self.config.node.mode != 'continuous':
+                    # Frames wait in the slot for a service call (replaced ones count as
+                    # dropped); taking them here would lose them uncounted.
+                    self._stop.wait(0.1)
+                    continue
+                frame = self._slot.take(timeout=0.2)
+                if frame is not None:
+                    self._run(frame)
+            except Exception as exc:  # noqa: B902 - the worker must outlive any bug
+                self._report_internal(exc)
+
+    def _run(self, frame: RawFrame) -> Outcome | None:
+        """
+        Process a taken frame once, publish and count it; never raises.
+
+        None when another caller had already claimed this frame or a newer one.
+        """
+        if not self._results.begin(frame.seq):
+            with self._stats_lock:
+                self._stats['superseded'] += 1
+            return None
+        outcome = Outcome(frame.stamp_ns, error='internal error: no outcome', kind='internal')
+        try:
+            outcome = self._process_and_publish(frame)
+        except Exception as exc:  # noqa: B902 - counted and reported, the caller goes on
+            outcome = Outcome(frame.stamp_ns, kind='internal',
+                              error=f'internal error: {type(exc).__name__}: {_clip(exc)}')
+            self._report_internal(exc)
+        finally:
+            self._results.finish(frame.seq, outcome)
+            self._waiting_since = None
+        return outcome
 
     def _decode(self, frame: RawFrame) -> tuple[Header, np.ndarray, np.ndarray, object]:
         # The first camera_info may arrive just after the first images (another topic).
         if not self._info_ready.is_set():
             self._info_ready.wait(timeout=0.5)
         info = self._info
-        color = deserialize_message(frame.color, Image)
-        depth_msg = deserialize_message(frame.depth, Image)
-        self._camera_frame = color.header.frame_id
+        color = _deserialize(frame.color, Image)
+        depth_msg = _deserialize(frame.depth, Image)
+        self._camera_frame = _clip(color.header.frame_id, 120)
         if info is None:
             raise ValueError(f'no camera_info received on {self._topic(INFO_TOPIC)}')
         rgb = conv.image_to_rgb(color)
@@ -288,21 +422,17 @@ class GraspPerceptionNode(Node):
                 f'camera_info is {intrinsics.width}x{intrinsics.height} but the images are '
                 f'{depth.shape[1]}x{depth.shape[0]}')
         if not np.isfinite(depth).any():
+            # The encoding is a known one by now: no need to quote it.
             raise ValueError(f'depth image ({depth_msg.encoding}) has no valid pixel '
                              '(all zero or NaN)')
         return color.header, rgb, depth, intrinsics
 
     def _target(self, camera_frame: str) -> tuple[str, str]:
         """``('base'|'camera', frame_id)`` of the published poses."""
-        frames = self.config.frames
-        target = frames.target_frame
+        target = self.config.frames.target_frame
         if not target or target == camera_frame:
             return 'camera', camera_frame
-        if target == frames.base_frame:
-            return 'base', target
-        raise ValueError(
-            f'frames.target_frame={target!r} is neither frames.base_frame '
-            f'{frames.base_frame!r} nor the camera frame {camera_frame!r}')
+        return 'base', target
 
     def _process(self, frame: RawFrame) -> tuple[Outcome, np.ndarray | None, float]:
         """Decode and run the pipeline; returns the outcome, the RGB and overhead (s)."""
@@ -311,13 +441,14 @@ class GraspPerceptionNode(Node):
             header, rgb, depth, intrinsics = self._decode(frame)
             kind, target = self._target(header.frame_id)
         except ValueError as exc:
-            return Outcome(frame.stamp_ns, error=str(exc)), None, 0.0
+            return Outcome(frame.stamp_ns, error=str(exc), kind='bad_frame'), None, 0.0
         t1 = time.perf_counter()
         with self._model_lock:
             try:
                 result = self._pipeline.process(rgb, depth, intrinsics)
             except ValueError as exc:
-                return Outcome(frame.stamp_ns, error=f'pipeline: {exc}'), None, 0.0
+                return (Outcome(frame.stamp_ns, error=f'pipeline: {exc}', kind='bad_frame'),
+                        None, 0.0)
         out_header = Header(stamp=header.stamp, frame_id=target)
         return (Outcome(frame.stamp_ns, out_header, result, kind), rgb, t1 - t0)
 
@@ -335,17 +466,21 @@ class GraspPerceptionNode(Node):
         overhead = decode_s + (t_end - t_pub) + callbacks
         pipeline_ms = outcome.result.timing_ms.get('total', np.nan)
         with self._stats_lock:
-            self._processed += 1
+            self._stats['processed'] += 1
             self._recent.append((time.monotonic(), (now_ns - frame.stamp_ns) * 1e-6,
                                  (now_ns - frame.received_ns) * 1e-6, pipeline_ms,
                                  overhead * 1e3, (t_end - t_start) * 1e3))
             if not outcome.result.accepted:
-                self._no_grasp += 1
+                self._stats['no_grasp'] += 1
         if not outcome.result.accepted:
-            reasons = Counter(c.reason.value for c in outcome.result.rejected)
-            self._log_throttled(f'no valid grasp in the frame: {self._reasons(reasons)}',
-                                level='info')
+            self._log_throttled(
+                f'no valid grasp in the frame: {self._reasons(self._rejections(outcome))}',
+                level='info')
         return outcome
+
+    @staticmethod
+    def _rejections(outcome: Outcome) -> Counter:
+        return Counter(c.reason.value for c in outcome.result.rejected)
 
     @staticmethod
     def _reasons(counts: Counter) -> str:
@@ -369,34 +504,61 @@ class GraspPerceptionNode(Node):
     # -- service ----------------------------------------------------------------------
     def _on_compute_grasp(self, request: Trigger.Request,
                           response: Trigger.Response) -> Trigger.Response:
-        frame = self._slot.newest(timeout=self.config.node.service_timeout_s)
+        try:
+            answer = self._answer()
+        except Exception as exc:  # noqa: B902 - a caller always gets an answer
+            self._report_internal(exc)
+            answer = {'error': f'internal error: {type(exc).__name__}: {_clip(exc)}',
+                      'reason': 'internal'}
+        response.success = 'error' not in answer
+        response.message = json.dumps(answer, separators=(',', ':'))
+        return response
+
+    def _fresh_frame(self) -> RawFrame | dict:
+        """Return the newest frame within ``node.service_max_age_s``, or the failure answer."""
+        node_cfg = self.config.node
+        deadline = time.monotonic() + node_cfg.service_timeout_s
+        while True:
+            frame = self._slot.newest()
+            age = time.monotonic() - frame.received_mono if frame is not None else np.inf
+            if frame is not None and (node_cfg.service_max_age_s == 0
+                                      or age <= node_cfg.service_max_age_s):
+                return frame
+            if time.monotonic() >= deadline or self._stop.is_set():
+                break
+            time.sleep(0.02)
         if frame is None:
-            response.success = False
-            response.message = (
-                f'no frame received within {self.config.node.service_timeout_s:.1f} s on '
+            return {'reason': 'no_frame', 'error': (
+                f'no frame received within {node_cfg.service_timeout_s:.1f} s on '
                 f'{self._topic(COLOR_TOPIC)} ({self._counts["color"]} msgs), '
                 f'{self._topic(DEPTH_TOPIC)} ({self._counts["depth"]} msgs), '
-                f'{self._topic(INFO_TOPIC)} ({self._counts["info"]} msgs)')
-            return response
-        try:
-            outcome = self._process_and_publish(frame)
-        except Exception as exc:
-            outcome = Outcome(frame.stamp_ns, error=f'internal error: {type(exc).__name__}: '
-                              f'{exc}')
-            self._report_bad(outcome.error)
+                f'{self._topic(INFO_TOPIC)} ({self._counts["info"]} msgs)')}
+        return {'reason': 'stale_frame', 'stamp': frame.stamp_ns * 1e-9, 'error': (
+            f'the newest frame arrived {age:.1f} s ago, more than node.service_max_age_s='
+            f'{node_cfg.service_max_age_s:g} s: is the camera still publishing?')}
+
+    def _answer(self) -> dict:
+        frame = self._fresh_frame()
+        if isinstance(frame, dict):
+            return frame
+        outcome = None
+        if self._slot.claim(frame):
+            outcome = self._run(frame)
+        if outcome is None:
+            # Being processed by the worker or another call, or done already: share it.
+            outcome = self._results.wait(frame.seq, timeout=_RESULT_WAIT_S)
+        if outcome is None:
+            return {'reason': 'internal', 'stamp': frame.stamp_ns * 1e-9,
+                    'error': f'no result for the frame within {_RESULT_WAIT_S:.0f} s'}
         if outcome.error is not None:
-            response.success = False
-            response.message = f'frame at {frame.stamp_ns * 1e-9:.6f} s: {outcome.error}'
-            return response
-        accepted = outcome.result.accepted
-        if not accepted:
-            reasons = Counter(c.reason.value for c in outcome.result.rejected)
-            response.success = False
-            response.message = f'no valid grasp: {self._reasons(reasons)}'
-            return response
-        response.success = True
-        response.message = json.dumps(self._grasps_json(outcome), separators=(',', ':'))
-        return response
+            return {'reason': outcome.kind, 'stamp': outcome.stamp_ns * 1e-9,
+                    'error': _clip(outcome.error)}
+        if not outcome.result.accepted:
+            counts = self._rejections(outcome)
+            return {'reason': 'no_grasp', 'stamp': outcome.stamp_ns * 1e-9,
+                    'error': f'no valid grasp: {self._reasons(counts)}',
+                    'rejected': dict(counts)}
+        return self._grasps_json(outcome)
 
     @staticmethod
     def _grasps_json(outcome: Outcome) -> dict:
@@ -412,25 +574,78 @@ class GraspPerceptionNode(Node):
                 'grasps': grasps}
 
     # -- problems and diagnostics -----------------------------------------------------
-    def _report_bad(self, message: str) -> None:
+    def _report_bad(self, message: str, *, frame: bool = True) -> None:
+        """Count a bad frame, or a bad message that never became a frame (``frame=False``)."""
+        message = _clip(message)
         with self._stats_lock:
-            self._bad_frames += 1
+            self._stats['bad' if frame else 'bad_messages'] += 1
             self._last_error = message
             self._last_error_time = time.monotonic()
         self._log_throttled(f'skipped frame: {message}', level='warn')
 
+    def _report_internal(self, exc: BaseException) -> None:
+        """Count and report a bug (never raises: it runs in the worker's last defence)."""
+        try:
+            if self._stop.is_set():
+                return  # publishers go away while stopping; nothing is lost
+            text = f'{type(exc).__name__}: {_clip(exc)}'
+            with self._stats_lock:
+                self._stats['internal'] += 1
+                self._last_internal = text
+                self._last_internal_time = time.monotonic()
+            where = ''.join(traceback.format_exception(exc)[-3:]).strip()
+            self._log_throttled(f'internal error: {text}\n{where}', level='error')
+        except Exception:  # noqa: B902 - logging itself failed: stderr is the last resort
+            print(f'{NODE_NAME}: internal error: {exc!r}', file=sys.stderr, flush=True)
+
     def _log_throttled(self, message: str, *, level: str) -> None:
         ok, suppressed = self._throttle.check(message, self.config.node.log_throttle_s)
-        if ok:
-            if suppressed:
-                message += f' ({suppressed} similar suppressed)'
-            getattr(self.get_logger(), level)(message)
+        if not ok:
+            return
+        if suppressed:
+            message += f' ({suppressed} similar suppressed)'
+        # rclpy fixes a call site's severity on its first call: one call site per level.
+        logger = self.get_logger()
+        if level == 'error':
+            logger.error(message)
+        elif level == 'warn':
+            logger.warning(message)
+        else:
+            logger.info(message)
+
+    def _health(self, now: float) -> tuple[bytes, str]:
+        """Level and message of the status: ERROR > STALE > WARN > OK."""
+        node_cfg = self.config.node
+        stall = node_cfg.stall_timeout_s
+        if not self._worker.is_alive() and not self._stop.is_set():
+            self._worker = self._start_worker()
+            return DiagnosticStatus.ERROR, 'the worker thread had ended and was restarted'
+        if self._last_internal and now - self._last_internal_time <= max(
+                2.0 * node_cfg.diagnostics_period_s, 5.0):
+            return DiagnosticStatus.ERROR, f'internal error: {self._last_internal}'
+        waiting_since = self._waiting_since
+        if (node_cfg.mode == 'continuous' and waiting_since is not None
+                and now - waiting_since > stall):
+            return DiagnosticStatus.ERROR, (
+                f'no frame processed for {now - waiting_since:.1f} s while frames arrive '
+                '(worker stalled)')
+        if self._last_received and now - self._last_received > stall:
+            return DiagnosticStatus.STALE, (
+                f'no synchronised frame for {now - self._last_received:.1f} s on '
+                f'{self._topic(COLOR_TOPIC)} and {self._topic(DEPTH_TOPIC)}')
+        if self._last_error and now - self._last_error_time <= max(
+                2.0 * node_cfg.diagnostics_period_s, 1.0):
+            return DiagnosticStatus.WARN, self._last_error
+        if self._slot.received == 0:
+            return DiagnosticStatus.WARN, (
+                f'no synchronised frame yet on {self._topic(COLOR_TOPIC)}')
+        return DiagnosticStatus.OK, 'processing'
 
     def _publish_diagnostics(self) -> None:
         now = time.monotonic()
         with self._stats_lock:
             recent = list(self._recent)
-            processed, bad, no_grasp = self._processed, self._bad_frames, self._no_grasp
+            stats = self._stats.copy()
             last_error, error_age = self._last_error, now - self._last_error_time
         window = [r for r in recent if now - r[0] <= 10.0]
         rate = 0.0
@@ -441,24 +656,21 @@ class GraspPerceptionNode(Node):
         def stat(col: int, q: float) -> str:
             return f'{np.percentile(cols[:, col], q):.2f}' if len(cols) else 'nan'
 
-        status = DiagnosticStatus(name=f'{self.get_name()}: grasp pipeline',
-                                  hardware_id=self._camera_frame or 'unknown')
-        period = self.config.node.diagnostics_period_s
-        if last_error and error_age <= max(2.0 * period, 1.0):
-            status.level, status.message = DiagnosticStatus.WARN, last_error
-        elif self._slot.received == 0:
-            status.level = DiagnosticStatus.WARN
-            status.message = f'no synchronised frame yet on {self._topic(COLOR_TOPIC)}'
-        else:
-            status.level, status.message = DiagnosticStatus.OK, 'processing'
+        # The fully qualified name tells two nodes apart; the colour topic names the camera
+        # from the start (the frame id is known only once a frame has arrived).
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: grasp pipeline',
+                                  hardware_id=self._topic(COLOR_TOPIC))
+        status.level, status.message = self._health(now)
         values = {
             'mode': self.config.node.mode,
             'frames_received': self._slot.received,
-            'frames_processed': processed,
-            'frames_dropped': self._slot.dropped,
+            'frames_processed': stats['processed'],
+            'frames_dropped': self._slot.dropped + stats['superseded'],
             'sync_unpaired': self._sync.stats.dropped,
-            'bad_frames': bad,
-            'frames_without_grasp': no_grasp,
+            'bad_frames': stats['bad'],
+            'bad_messages': stats['bad_messages'],
+            'internal_errors': stats['internal'],
+            'frames_without_grasp': stats['no_grasp'],
             'rate_hz': f'{rate:.2f}',
             'latency_ms_median': stat(0, 50), 'latency_ms_p95': stat(0, 95),
             'processing_ms_median': stat(1, 50),
@@ -466,8 +678,10 @@ class GraspPerceptionNode(Node):
             'overhead_ms_median': stat(3, 50), 'overhead_ms_p95': stat(3, 95),
             'color_msgs': self._counts['color'], 'depth_msgs': self._counts['depth'],
             'camera_info_msgs': self._counts['info'],
+            'camera_frame': self._camera_frame,
             'last_error': last_error,
             'last_error_age_s': f'{error_age:.1f}' if last_error else '',
+            'last_internal_error': self._last_internal,
         }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
@@ -486,9 +700,30 @@ class GraspPerceptionNode(Node):
         super().destroy_node()
 
 
+def _params_files(args: list[str]) -> list[str]:
+    """Return the ``--params-file`` paths among ROS arguments."""
+    return [args[i + 1] for i, a in enumerate(args[:-1]) if a == '--params-file']
+
+
+def _init_error(exc: Exception) -> str:
+    """Return rcl's init error in one line, without its C source locations."""
+    text = re.sub(r',? at /\S+:\d+', '', str(exc)).replace('\n', ' ')
+    return re.sub(r'^failed to initialize rcl: ', '', text).strip()
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until Ctrl-C or shutdown (console script ``grasp_perception_node``)."""
-    rclpy.init(args=args)
+    argv = sys.argv if args is None else args
+    for path in _params_files(argv):
+        if not Path(path).is_file():
+            print(f'{NODE_NAME}: cannot start: params file {path} does not exist',
+                  file=sys.stderr)
+            return 1
+    try:
+        rclpy.init(args=args)
+    except RCLError as exc:  # e.g. a params file rcl cannot parse
+        print(f'{NODE_NAME}: cannot start: {_init_error(exc)}', file=sys.stderr)
+        return 1
     node = None
     try:
         node = GraspPerceptionNode()

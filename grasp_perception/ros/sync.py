@@ -13,6 +13,7 @@ import threading
 from typing import Any, Generic, TypeVar
 
 T = TypeVar('T')
+R = TypeVar('R')
 
 
 @dataclass
@@ -93,6 +94,13 @@ class ApproximateTimeSync:
                 if diff <= self.slop_ns and (best is None or diff < best[1]):
                     best = (index, diff)
             if best is None:
+                # Stamps only grow per stream: what the other stream queued more than the
+                # slop before this message can pair with nothing any more. Dropping it
+                # now keeps the queues (whole images) from sitting full for ever.
+                keep = [(s, it) for s, it in queue if s >= stamp_ns - self.slop_ns]
+                self.stats.dropped += len(queue) - len(keep)
+                queue.clear()
+                queue.extend(keep)
                 mine = self._queues[stream]
                 if len(mine) == mine.maxlen:
                     self.stats.dropped += 1
@@ -112,14 +120,6 @@ class ApproximateTimeSync:
             if stream == 'color':
                 return stamp_ns, item, partner
             return partner_stamp, partner, item
-
-    def reset(self) -> None:
-        """Forget every queued message (counts them as dropped)."""
-        with self._lock:
-            self.stats.dropped += sum(len(q) for q in self._queues.values())
-            for q in self._queues.values():
-                q.clear()
-            self._last_pair_ns = None
 
 
 class LatestSlot(Generic[T]):
@@ -167,13 +167,70 @@ class LatestSlot(Generic[T]):
             self._cond.wait_for(lambda: self._item is not None or self._closed, timeout)
             return self._item
 
-    def discard_fresh(self) -> None:
-        """Mark the current item as taken without returning it (on-demand mode)."""
+    def claim(self, item: T) -> bool:
+        """Mark ``item`` taken if it is the untaken newest; True if this call took it."""
         with self._cond:
-            self._fresh = False
+            if self._fresh and self._item is item:
+                self._fresh = False
+                return True
+            return False
 
     def close(self) -> None:
         """Wake every waiter; later ``take`` calls return None."""
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+
+
+class SharedResults(Generic[R]):
+    """
+    Results of frames keyed by stamp, computed once however many ask (single flight).
+
+    A consumer calls :meth:`begin` before computing frame ``key``: True means it must
+    compute and then :meth:`finish`; False means the frame (or a newer one) is done or
+    being computed by someone else, whose result :meth:`wait` returns. Only the newest
+    result is kept, so the state stays bounded.
+    """
+
+    def __init__(self) -> None:
+        """Start with no result."""
+        self._cond = threading.Condition()
+        self._running: set[int] = set()
+        self._key: int | None = None
+        self._result: R | None = None
+
+    def begin(self, key: int) -> bool:
+        """Claim frame ``key``; False when it or a newer frame is done or in progress."""
+        with self._cond:
+            if key in self._running or (self._key is not None and self._key >= key):
+                return False
+            self._running.add(key)
+            return True
+
+    def finish(self, key: int, result: R) -> None:
+        """Publish the result of a claimed frame and wake the waiters."""
+        with self._cond:
+            self._running.discard(key)
+            if self._key is None or key >= self._key:
+                self._key, self._result = key, result
+            self._cond.notify_all()
+
+    def latest(self) -> tuple[int | None, R | None]:
+        """``(key, result)`` of the newest finished frame, or ``(None, None)``."""
+        with self._cond:
+            return self._key, self._result
+
+    def wait(self, key: int, timeout: float | None) -> R | None:
+        """
+        Wait for the result of frame ``key`` or a newer one; None on timeout.
+
+        Also None when nobody is computing ``key`` and no result as new exists.
+        """
+        def ready() -> bool:
+            return (self._key is not None and self._key >= key) or key not in self._running
+
+        with self._cond:
+            self._cond.wait_for(ready, timeout)
+            if self._key is not None and self._key >= key:
+                return self._result
+            return None

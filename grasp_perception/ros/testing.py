@@ -210,13 +210,28 @@ def wait_until(predicate: Callable[[], Any], *, timeout: float, what: str,
         time.sleep(interval)
 
 
-def node_diagnostics(client: 'Client', name: str = 'grasp_perception_node') -> dict:
-    """Return the key/values of the node's newest /diagnostics status, or {}."""
+def node_status(client: 'Client', name: str = 'grasp_perception_node') -> Any:
+    """
+    Return the node's newest /diagnostics DiagnosticStatus, or None.
+
+    ``name`` is the node's fully qualified name, or its bare name in any namespace.
+    """
     for _, msg in reversed(client.received['/diagnostics']):
         for status in msg.status:
-            if status.name.startswith(name):
-                return {kv.key: kv.value for kv in status.values}
-    return {}
+            fqn = status.name.split(':', 1)[0]
+            if fqn == name or fqn.rsplit('/', 1)[-1] == name:
+                return status
+    return None
+
+
+def node_diagnostics(client: 'Client', name: str = 'grasp_perception_node') -> dict:
+    """Return the key/values of the node's newest /diagnostics status, or {}."""
+    status = node_status(client, name)
+    return {kv.key: kv.value for kv in status.values} if status is not None else {}
+
+
+#: Where every frame the node received ends up (they add up to ``frames_received``).
+FRAME_FATES = ('frames_processed', 'frames_dropped', 'bad_frames', 'internal_errors')
 
 
 def wait_frames_handled(client: 'Client', frames: int, *, timeout: float,
@@ -229,8 +244,7 @@ def wait_frames_handled(client: 'Client', frames: int, *, timeout: float,
     """
     def settled(least: int) -> dict | None:
         d = node_diagnostics(client)
-        done = d and sum(int(d[k]) for k in (
-            'frames_processed', 'frames_dropped', 'bad_frames')) == int(d['frames_received'])
+        done = d and sum(int(d[k]) for k in FRAME_FATES) == int(d['frames_received'])
         return d if done and int(d['frames_received']) >= least else None
 
     try:
@@ -243,3 +257,59 @@ def wait_frames_handled(client: 'Client', frames: int, *, timeout: float,
     except TimeoutError:
         pass
     return settled(frames - 1)
+
+
+class CameraPublisher:
+    """
+    Publishes colour, depth and camera_info like a camera driver, from a :class:`Client`.
+
+    Reliable QoS (which the node's best-effort subscriptions accept) so that a test
+    loses no frame to the transport. A message given as ``bytes`` is published as is
+    (serialised CDR, e.g. garbage for a fuzz case).
+    """
+
+    FRAME_ID = 'camera_color_optical_frame'
+
+    def __init__(self, client: Client, namespace: str = '') -> None:
+        """Create the three publishers under ``namespace`` (realsense-ros names)."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image
+
+        qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+        ns = namespace.rstrip('/')
+        self.pubs = {name: client.node.create_publisher(kind, f'{ns}/{topic}', qos)
+                     for name, kind, topic in (
+                         ('color', Image, 'color/image_raw'),
+                         ('depth', Image, 'aligned_depth_to_color/image_raw'),
+                         ('info', CameraInfo, 'color/camera_info'))}
+
+    def wait_for_node(self, procs: Sequence[Proc] = (), timeout: float = 30.0) -> None:
+        """Wait until the node subscribes to all three topics."""
+        wait_until(lambda: all(p.get_subscription_count() for p in self.pubs.values()),
+                   timeout=timeout, what='the node to subscribe', procs=procs)
+
+    @classmethod
+    def header(cls, stamp_ns: int) -> Any:
+        """Return a ``std_msgs/Header`` at ``stamp_ns`` in the camera optical frame."""
+        from std_msgs.msg import Header
+
+        h = Header(frame_id=cls.FRAME_ID)
+        h.stamp.sec, h.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        return h
+
+    @classmethod
+    def frame(cls, scene: Any, stamp_ns: int, *, color_encoding: str = 'rgb8',
+              depth_encoding: str = '16UC1') -> tuple:
+        """Return the ``(color, depth, camera_info)`` messages of a synthetic scene."""
+        from . import conversions as conv
+
+        h = cls.header(stamp_ns)
+        return (conv.rgb_to_image(scene.rgb, h, encoding=color_encoding),
+                conv.depth_to_image(scene.depth, h, encoding=depth_encoding),
+                conv.intrinsics_to_camera_info(scene.intrinsics, h))
+
+    def send(self, color: Any, depth: Any, info: Any) -> None:
+        """Publish one frame, camera_info first like a driver; None skips a message."""
+        for name, msg in (('info', info), ('color', color), ('depth', depth)):
+            if msg is not None:
+                self.pubs[name].publish(msg)

@@ -908,8 +908,7 @@ def build_maskrcnn_segmenter(config: SegmentationConfig) -> MaskRCNNSegmenter:
     """
     Build the ``maskrcnn`` segmenter from the config (loads the weights once).
 
-    ``config.sam.enabled`` adds SAM refinement; with an empty ``sam.checkpoint`` the
-    segmenter runs without SAM and warns once.
+    ``config.sam.enabled`` adds SAM refinement (its checkpoint is loaded now too).
     """
     mc = config.maskrcnn
     predictor = build_maskrcnn(

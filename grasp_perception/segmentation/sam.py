@@ -13,7 +13,6 @@ then loaded here with ``weights_only=True``.
 """
 from __future__ import annotations
 
-import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -24,11 +23,9 @@ from ..checkpoint import load_torch_file
 from ..config import SamConfig
 from ..types import Segmentation
 
-log = logging.getLogger(__name__)
 
 SAM_TYPES = ('vit_b', 'vit_l', 'vit_h', 'vit_t')
 _EMBED_DIMS = {768: 'vit_b', 1024: 'vit_l', 1280: 'vit_h'}
-_warned_no_checkpoint = False
 
 
 class SamWeightsError(ValueError):
@@ -213,18 +210,13 @@ def build_sam(checkpoint: str | os.PathLike | None, device: str = 'auto', *,
 
 def build_sam_refiner(config: SamConfig, *, device: str = 'auto') -> SamRefiner | None:
     """
-    Build the refiner the config asks for; None (warned once) without a checkpoint.
+    Build the refiner the config asks for; None when SAM is disabled.
 
-    A checkpoint path that is set but wrong raises :class:`SamWeightsError` at start-up.
+    An empty, missing or wrong checkpoint raises :class:`SamWeightsError` at start-up.
     """
-    global _warned_no_checkpoint
     if not config.enabled:
         return None
     if not config.checkpoint:
-        if not _warned_no_checkpoint:
-            log.warning('sam.enabled is true but sam.checkpoint is empty: running Mask '
-                        'R-CNN without SAM refinement')
-            _warned_no_checkpoint = True
-        return None
+        raise SamWeightsError('sam.enabled is true but sam.checkpoint is empty')
     return build_sam(config.checkpoint, device, model_type=config.model_type,
                      min_score=config.min_score)
