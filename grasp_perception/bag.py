@@ -8,7 +8,8 @@ frame, plus the optional synthetic ground truth on ``/ground_truth/*``.
 Reading: :func:`read_rgbd_frames` yields :class:`BagFrame` objects of colour and
 depth synchronised by header stamp (exact, or nearest within a slop), with the
 latest camera_info and any ground truth recorded at that stamp. Both ``mcap`` and
-``sqlite3`` storage are read.
+``sqlite3`` storage are read; an mcap file cut off (no footer) is read up to the
+damage, and :class:`BagCorruptError` follows the frames before it.
 
 The image helpers (:func:`image_to_numpy`, :func:`numpy_to_image`, ...) work on the
 message dataclasses of the rosbags type store, not on rclpy messages.
@@ -19,14 +20,17 @@ from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 import json
+import mmap
 from pathlib import Path
 import shutil
-from typing import Any, Iterable, Iterator
+import struct
+from typing import Any, Callable, Iterable, Iterator
 import warnings
 
 from grasp_perception.camera import CameraIntrinsics, check_depth, depth_from_millimetres
 from grasp_perception.camera import depth_to_millimetres
 import numpy as np
+import yaml
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 INFO_TYPE = 'sensor_msgs/msg/CameraInfo'
@@ -351,33 +355,187 @@ def write_rgbd_bag(path: str | Path, frames: Iterable[BagFrame], *,
 
 # -- reading ----------------------------------------------------------------------------
 
-def _open_reader(path: Path) -> Any:
-    from rosbags.highlevel import AnyReader
+class BagCorruptError(ValueError):
+    """The bag's data is damaged (cut off, unreadable) after the frames read before it."""
+
+    def __init__(self, message: str, lost: int | None = None) -> None:
+        """``lost``: colour images the bag's metadata counts but not read (None: unknown)."""
+        super().__init__(message)
+        self.lost = lost
+
+
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+
+
+@dataclass
+class _Connection:
+    topic: str
+    msgtype: str
+    msgcount: int = 0
+
+
+def _mcap_string(buf: Any, pos: int) -> str:
+    (size,) = struct.unpack_from('<I', buf, pos)
+    if pos + 4 + size > len(buf):
+        raise ValueError(f'a string is cut off at byte {pos}')
+    return bytes(buf[pos + 4:pos + 4 + size]).decode()
+
+
+class _McapSalvage:
+    """
+    Reads the complete records of .mcap files whose end is missing (no footer, no index).
+
+    rosbags needs an mcap file's footer and summary, which a killed recorder or a copy
+    cut short does not leave; the records before the damage are still good. This
+    offers the part of rosbags' AnyReader used here; :meth:`messages` yields the
+    messages before the damage, then raises ValueError saying where it is.
+    """
+
+    def __init__(self, files: list[Path], expected: dict[str, int]) -> None:
+        self.files = files
+        self.expected = expected  # topic -> message count in metadata.yaml
+        self.connections: list[_Connection] = []
+        self._by_topic: dict[str, _Connection] = {}
+        try:
+            for conn, *_ in self._scan():
+                conn.msgcount += 1
+        except ValueError:
+            pass  # raised again by messages(), after the messages before it
+
+    @classmethod
+    def from_path(cls, path: Path) -> '_McapSalvage | None':
+        """Return the salvage reader of ``path``; None without mcap files that start well."""
+        try:
+            info = yaml.safe_load((path / 'metadata.yaml').read_text())
+            info = info['rosbag2_bagfile_information']
+            expected = {t['topic_metadata']['name']: int(t['message_count'])
+                        for t in info['topics_with_message_count']}
+            files = [path / name for name in info['relative_file_paths']]
+        except Exception:  # metadata.yaml is missing or damaged too
+            expected = {}
+            files = [path] if path.is_file() else sorted(path.glob('*.mcap'))
+        files = [f for f in files if f.is_file()]
+
+        def starts_well(file: Path) -> bool:
+            with open(file, 'rb') as f:
+                return f.read(9) == _MCAP_MAGIC + b'\x01'
+
+        if not files or not all(f.suffix == '.mcap' and starts_well(f) for f in files):
+            return None
+        return cls(files, expected)
+
+    def _scan(self) -> Iterator[tuple[_Connection, int, Any, int, int]]:
+        """Yield ``(connection, log time, buffer, start, end)`` of each message's data."""
+        for file in self.files:
+            with open(file, 'rb') as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+                try:
+                    complete = yield from self._records(buf, 8, len(buf), {}, {})
+                except Exception as exc:  # struct, decompression, decoding errors alike
+                    raise ValueError(f'{file.name} ({len(buf)} bytes): {exc}') from exc
+                if not complete:
+                    raise ValueError(f'{file.name} ends after {len(buf)} bytes without the '
+                                     'MCAP footer')
+
+    def _records(self, buf: Any, pos: int, end: int, schemas: dict, channels: dict
+                 ) -> Iterator[tuple[_Connection, int, Any, int, int]]:
+        """Yield the messages of the records in ``buf[pos:end]``; True at the data's end."""
+        while pos < end:
+            start = pos
+            if pos + 9 > end:
+                raise ValueError(f'the record at byte {start} is cut off')
+            op, size = struct.unpack_from('<BQ', buf, pos)
+            body, pos = pos + 9, pos + 9 + size
+            if op in (0x02, 0x0F):  # footer, data end: only the index follows
+                return True
+            if op == 0x06:  # chunk: times, sizes, compression, then records
+                _, _, raw_size, crc = struct.unpack_from('<QQQI', buf, body)
+                compression = _mcap_string(buf, body + 28)
+                first = body + 40 + len(compression.encode())
+                (length,) = struct.unpack_from('<Q', buf, first - 8)
+                if compression:
+                    if first + length > end:
+                        raise ValueError(f'the chunk at byte {start} is cut off')
+                    from rosbags.rosbag2.storage_mcap import decompress
+                    inner = decompress(buf[first:first + length], compression, raw_size, crc)
+                    yield from self._records(inner, 0, len(inner), schemas, channels)
+                else:  # the complete records of a chunk cut short are good
+                    yield from self._records(buf, first, min(first + length, end), schemas,
+                                             channels)
+            if pos > end:
+                raise ValueError(f'the record at byte {start} is cut off')
+            if op == 0x03:  # schema: id, name
+                schemas[struct.unpack_from('<H', buf, body)[0]] = _mcap_string(buf, body + 2)
+            elif op == 0x04:  # channel: id, schema id, topic
+                cid, sid = struct.unpack_from('<HH', buf, body)
+                topic = _mcap_string(buf, body + 4)
+                if topic not in self._by_topic:
+                    self._by_topic[topic] = _Connection(topic, schemas.get(sid, ''))
+                    self.connections.append(self._by_topic[topic])
+                channels[cid] = self._by_topic[topic]
+            elif op == 0x05:  # message: channel, sequence, log time, publish time, data
+                cid, _, log_ns = struct.unpack_from('<HIQ', buf, body)
+                if cid in channels:
+                    yield channels[cid], log_ns, buf, body + 22, pos
+        return False
+
+    def messages(self, connections: Iterable[_Connection] | None = None
+                 ) -> Iterator[tuple[_Connection, int, bytes]]:
+        """Yield ``(connection, log time, raw)`` up to the damage, then raise ValueError."""
+        wanted = None if connections is None else {c.topic for c in connections}
+        for conn, log_ns, buf, start, end in self._scan():
+            if wanted is None or conn.topic in wanted:
+                yield conn, log_ns, buf[start:end]
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        """Deserialise CDR ``raw`` of ``msgtype``."""
+        return typestore().deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        """Nothing to close: each scan opens and closes its files."""
+
+
+def check_bag_path(path: Path) -> None:
+    """Raise ValueError when ``path`` does not exist or is an empty directory."""
     if not path.exists():
         raise ValueError(f'bag {path} does not exist')
+    if path.is_dir() and not any(path.iterdir()):
+        raise ValueError(f'bag directory {path} is empty')
+
+
+def open_bag(path: Path) -> Any:
+    """
+    Open a bag for reading: a rosbags AnyReader, or a reader of a cut-off mcap's start.
+
+    The reader has ``connections`` (``topic``, ``msgtype``, ``msgcount``),
+    ``messages(connections=)``, ``deserialize(raw, msgtype)`` and ``close()``; the
+    messages of a damaged bag end with an exception. ValueError: no readable bag.
+    """
+    from rosbags.highlevel import AnyReader
+    check_bag_path(path)
     try:
         reader = AnyReader([path], default_typestore=typestore())
         reader.open()
+        return reader
     except Exception as exc:  # rosbags raises many types for damaged bags
-        raise ValueError(f'cannot open bag {path}: {type(exc).__name__}: {exc}') from exc
-    return reader
+        salvage = _McapSalvage.from_path(path)
+        if salvage is None:
+            raise ValueError(f'cannot open bag {path}: {type(exc).__name__}: {exc}') from exc
+        return salvage
 
 
-def _first_message(reader: Any, conns: list, path: Path) -> Any | None:
-    try:
-        for conn, _, raw in reader.messages(connections=conns):
-            return reader.deserialize(raw, conn.msgtype)
-    except Exception as exc:
-        raise ValueError(f'bag {path} is corrupt: {type(exc).__name__}: {exc}') from exc
-    return None
+def _expected_count(reader: Any, topic: str) -> int | None:
+    """Messages of ``topic`` the bag's metadata or index counts (None: unknown)."""
+    if isinstance(reader, _McapSalvage):
+        return reader.expected.get(topic)
+    return sum(c.msgcount for c in reader.connections if c.topic == topic)
 
 
 def _pick_topics(reader: Any, path: Path, color_topic: str | None, depth_topic: str | None,
                  info_topic: str | None) -> tuple[str, str, str]:
-    by_topic: dict[str, list] = {}
+    # Names and types only: the messages themselves may be damaged.
+    types: dict[str, str] = {}
     for conn in reader.connections:
-        by_topic.setdefault(conn.topic, []).append(conn)
-    types = {topic: conns[0].msgtype for topic, conns in by_topic.items()}
+        types.setdefault(conn.topic, conn.msgtype)
     listing = ', '.join(f'{t} [{m}]' for t, m in sorted(types.items())) or 'none'
 
     def check(topic: str, msgtype: str, role: str) -> str:
@@ -400,21 +558,14 @@ def _pick_topics(reader: Any, path: Path, color_topic: str | None, depth_topic: 
         raise ValueError(f'bag {path} has several {role} topic candidates {sorted(candidates)}; '
                          f'name one with {role}_topic=')
 
-    if color_topic is None or depth_topic is None:
-        images = [t for t, m in types.items() if m == IMAGE_TYPE and not t.startswith(GT_PREFIX)]
-        colors, depths = [], []
-        for topic in images:
-            msg = _first_message(reader, by_topic[topic], path)
-            encoding = str(msg.encoding) if msg is not None else ''
-            if encoding in COLOR_ENCODINGS:
-                colors.append(topic)
-            elif encoding in DEPTH_ENCODINGS:
-                depths.append(topic)
-        if color_topic is None:
-            color_topic = choose(colors, DEFAULT_COLOR_TOPIC, 'color/image_raw', 'color')
-        if depth_topic is None:
-            depth_topic = choose(depths, DEFAULT_DEPTH_TOPIC, 'aligned_depth_to_color/image_raw',
-                                 'depth')
+    images = [t for t, m in types.items() if m == IMAGE_TYPE and not t.startswith(GT_PREFIX)]
+    depths = [t for t in images if 'depth' in t.lower()]
+    if color_topic is None:
+        color_topic = choose([t for t in images if t not in depths], DEFAULT_COLOR_TOPIC,
+                             'color/image_raw', 'color')
+    if depth_topic is None:
+        depth_topic = choose(depths, DEFAULT_DEPTH_TOPIC, 'aligned_depth_to_color/image_raw',
+                             'depth')
     check(color_topic, IMAGE_TYPE, 'color')
     check(depth_topic, IMAGE_TYPE, 'depth')
     if info_topic is None:
@@ -432,8 +583,9 @@ def find_rgbd_topics(path: str | Path, *, color_topic: str | None = None,
     """
     Find a bag's colour, depth and camera_info topics and count its colour frames.
 
-    Topics given are checked; missing ones are found from the message types and
-    encodings when that is unambiguous.
+    Topics given are checked; missing ones are found from the topics' names and types
+    when that is unambiguous: depth is the Image topic whose name says ``depth``,
+    colour the other one (the synthetic-bag defaults win).
 
     Parameters
     ----------
@@ -449,11 +601,11 @@ def find_rgbd_topics(path: str | Path, *, color_topic: str | None = None,
     Raises
     ------
     ValueError
-        Missing or corrupt bag, missing or ambiguous topics.
+        Missing or unreadable bag, missing or ambiguous topics.
 
     """
     path = Path(path)
-    reader = _open_reader(path)
+    reader = open_bag(path)
     try:
         topics = _pick_topics(reader, path, color_topic, depth_topic, info_topic)
         count = sum(c.msgcount for c in reader.connections if c.topic == topics[0])
@@ -462,14 +614,33 @@ def find_rgbd_topics(path: str | Path, *, color_topic: str | None = None,
     return (*topics, count)
 
 
+#: ``on_invalid(stamp_ns, reason, message)`` of a frame or message that was skipped.
+InvalidHook = Callable[[int, str, str], None]
+
+
+class _FrameError(ValueError):
+    """A frame that cannot be processed; ``reason`` is the category of the message."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def _decode(reason: str, role: str, convert: Callable[[Any], Any], msg: Any) -> Any:
+    try:
+        return convert(msg)
+    except ValueError as exc:
+        raise _FrameError(reason, f'{role}: {exc}') from None
+
+
 class _Synchroniser:
     """Pairs colour and depth by header stamp; attaches camera_info and ground truth."""
 
     MAX_PENDING = 64
 
-    def __init__(self, slop_ns: int, skip_invalid: bool) -> None:
+    def __init__(self, slop_ns: int, on_invalid: InvalidHook | None) -> None:
         self.slop = slop_ns
-        self.skip_invalid = skip_invalid
+        self.on_invalid = on_invalid
         self.colors: deque = deque()
         self.depths: deque = deque()
         self.ready: deque = deque()  # (stamp, color_msg, depth_msg)
@@ -483,12 +654,18 @@ class _Synchroniser:
             queue.clear()
             queue.extend(items)
         while len(queue) > self.MAX_PENDING:
-            queue.popleft()
+            stamp, _ = queue.popleft()
+            if queue is self.colors:
+                self._unpaired(stamp)
         self._match(final=False)
 
     def _match(self, final: bool) -> None:
-        while self.colors and self.depths:
+        while self.colors and (self.depths or final):
             c_stamp, c_msg = self.colors[0]
+            if not self.depths:  # the bag has ended
+                self.colors.popleft()
+                self._unpaired(c_stamp)
+                continue
             best = min(range(len(self.depths)), key=lambda i: abs(self.depths[i][0] - c_stamp))
             d_stamp = self.depths[best][0]
             # Decide only when no later depth can be closer (or the bag has ended).
@@ -500,8 +677,15 @@ class _Synchroniser:
                 for _ in range(best + 1):
                     self.depths.popleft()
                 self.ready.append((c_stamp, c_msg, d_msg))
+            else:
+                self._unpaired(c_stamp)
             while self.depths and self.depths[0][0] < c_stamp - self.slop:
                 self.depths.popleft()
+
+    def _unpaired(self, stamp: int) -> None:
+        if self.on_invalid is not None:
+            self.on_invalid(stamp, 'no depth image', 'no depth image within '
+                            f'{self.slop * 1e-6:g} ms of the colour image')
 
     def add_gt(self, stamp: int, key: str, value: Any) -> None:
         self.gt.setdefault(stamp, {})[key] = value
@@ -520,51 +704,58 @@ class _Synchroniser:
             if not self.infos and now_ns is not None and len(self.ready) < self.MAX_PENDING:
                 return  # wait for the first camera_info
             _, c_msg, d_msg = self.ready.popleft()
-            frame = self._build(stamp, c_msg, d_msg)
+            try:
+                frame = self._build(stamp, c_msg, d_msg)
+            except _FrameError as exc:
+                if self.on_invalid is None:
+                    raise ValueError(f'frame at stamp {stamp} ns: {exc}') from None
+                self.on_invalid(stamp, exc.reason, str(exc))
+                frame = None
             for old in [s for s in self.gt if s <= stamp + self.slop]:
                 if old < stamp - self.slop or old == stamp:
                     del self.gt[old]
             if frame is not None:
                 yield frame
 
-    def _build(self, stamp: int, c_msg: Any, d_msg: Any) -> BagFrame | None:
-        try:
-            if not self.infos:
-                raise ValueError(f'no camera_info received for the frame at {stamp} ns')
-            earlier = [m for s, m in self.infos if s <= stamp + self.slop]
-            info = earlier[-1] if earlier else self.infos[0][1]
-            intrinsics = intrinsics_from_camera_info(info)
-            rgb = color_from_image(c_msg)
-            depth = depth_from_image(d_msg)
-            if rgb.shape[:2] != depth.shape:
-                raise ValueError(f'colour is {rgb.shape[:2]} but depth is {depth.shape}')
-            if rgb.shape[:2] != intrinsics.shape:
-                raise ValueError(f'colour is {rgb.shape[:2]} but camera_info says '
-                                 f'{intrinsics.shape}')
-            frame = BagFrame(stamp_ns=stamp, rgb=rgb, depth=depth, intrinsics=intrinsics,
-                             frame_id=str(c_msg.header.frame_id))
-            gt = self.gt.get(stamp)
-            if gt is None:
-                near = [s for s in self.gt if abs(s - stamp) <= self.slop]
-                gt = self.gt[min(near, key=lambda s: abs(s - stamp))] if near else {}
-            frame.ground_truth = gt.get('scene')
-            if 'instances' in gt:
-                frame.gt_instances = image_to_numpy(gt['instances']).astype(np.uint16)
-            if 'depth' in gt:
-                frame.gt_depth = image_to_numpy(gt['depth']).astype(np.float32)
-            if 'normals' in gt:
-                frame.gt_normals = image_to_numpy(gt['normals']).astype(np.float32)
-            return frame
-        except ValueError as exc:
-            if not self.skip_invalid:
-                raise ValueError(f'frame at stamp {stamp} ns: {exc}') from exc
-            warnings.warn(f'skipping frame at stamp {stamp} ns: {exc}', stacklevel=3)
-            return None
+    def _build(self, stamp: int, c_msg: Any, d_msg: Any) -> BagFrame:
+        """Decode a frame; _FrameError says why it cannot be, as the node would skip it."""
+        if not self.infos:
+            raise _FrameError('no camera_info', f'no camera_info received for the frame at '
+                              f'{stamp} ns')
+        earlier = [m for s, m in self.infos if s <= stamp + self.slop]
+        info = earlier[-1] if earlier else self.infos[0][1]
+        intrinsics = _decode('bad camera_info', 'camera_info', intrinsics_from_camera_info, info)
+        rgb = _decode('bad colour image', 'colour image', color_from_image, c_msg)
+        depth = _decode('bad depth image', 'depth image', depth_from_image, d_msg)
+        if rgb.shape[:2] != depth.shape:
+            raise _FrameError('size mismatch', f'colour is {rgb.shape[:2]} but depth is '
+                              f'{depth.shape}')
+        if rgb.shape[:2] != intrinsics.shape:
+            raise _FrameError('size mismatch', f'colour is {rgb.shape[:2]} but camera_info '
+                              f'says {intrinsics.shape}')
+        if not np.isfinite(depth).any():
+            raise _FrameError('no valid depth', f'depth image ({d_msg.encoding}) has no valid '
+                              'pixel (all zero or NaN)')
+        frame = BagFrame(stamp_ns=stamp, rgb=rgb, depth=depth, intrinsics=intrinsics,
+                         frame_id=str(c_msg.header.frame_id))
+        gt = self.gt.get(stamp)
+        if gt is None:
+            near = [s for s in self.gt if abs(s - stamp) <= self.slop]
+            gt = self.gt[min(near, key=lambda s: abs(s - stamp))] if near else {}
+        frame.ground_truth = gt.get('scene')
+        for key, dtype in (('instances', np.uint16), ('depth', np.float32),
+                           ('normals', np.float32)):
+            if key in gt:
+                pixels = _decode('bad ground truth', f'ground truth {key}', image_to_numpy,
+                                 gt[key])
+                setattr(frame, f'gt_{key}', pixels.astype(dtype))
+        return frame
 
 
 def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                      depth_topic: str | None = None, info_topic: str | None = None,
-                     slop_s: float = 0.02, skip_invalid: bool = False) -> Iterator[BagFrame]:
+                     slop_s: float = 0.02, skip_invalid: bool = False,
+                     on_invalid: InvalidHook | None = None) -> Iterator[BagFrame]:
     """
     Iterate over the synchronised RGB-D frames of a rosbag2 (mcap or sqlite3).
 
@@ -573,14 +764,20 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
     path
         bag directory (or a single ``.mcap`` / ``.db3`` file)
     color_topic, depth_topic, info_topic : str, optional
-        ``None`` finds them: the synthetic-bag defaults when present, else the only
-        Image topic with a colour (depth) encoding, or the only CameraInfo topic;
-        ambiguity raises ValueError listing the candidates.
+        ``None`` finds them from the bag's topic names and types (see
+        :func:`find_rgbd_topics`); ambiguity raises ValueError listing the candidates.
     slop_s : float
         Colour and depth whose header stamps differ by at most this (s) form a frame;
         each colour image is paired with the nearest depth image.
     skip_invalid : bool
         Skip (with a warning) frames that cannot be decoded instead of raising.
+    on_invalid : callable, optional
+        ``on_invalid(stamp_ns, reason, message)`` for each skipped frame (instead of the
+        warning; implies ``skip_invalid``): colour or depth that cannot be decoded
+        (unknown encoding, bad size or data length), no valid depth pixel, an invalid
+        or missing camera_info, mismatched sizes, a colour image without depth within
+        ``slop_s``, or a message that cannot be deserialised (at its bag time).
+        ``reason`` is a short category, ``message`` the detail.
 
     Yields
     ------
@@ -589,15 +786,21 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
 
     Raises
     ------
+    BagCorruptError
+        After the frames before the damage, when the bag is cut off or unreadable
+        part-way (a cut-off mcap is read up to the cut).
     ValueError
-        Missing or corrupt bag, missing or ambiguous topics, unknown encodings,
-        mismatched image sizes, degenerate camera_info (unless ``skip_invalid``).
+        Missing or unreadable bag, missing or ambiguous topics; unless skipping, bad
+        frames or messages.
 
     """
     if not np.isfinite(slop_s) or slop_s < 0:
         raise ValueError(f'slop_s must be >= 0, got {slop_s}')
+    if skip_invalid and on_invalid is None:
+        def on_invalid(stamp: int, reason: str, message: str) -> None:
+            warnings.warn(f'skipping frame at stamp {stamp} ns: {message}', stacklevel=2)
     path = Path(path)
-    reader = _open_reader(path)
+    reader = open_bag(path)
     try:
         color_topic, depth_topic, info_topic = _pick_topics(
             reader, path, color_topic, depth_topic, info_topic)
@@ -605,32 +808,45 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                    GT_DEPTH_TOPIC: 'depth', GT_NORMALS_TOPIC: 'normals'}
         wanted = {color_topic, depth_topic, info_topic, *gt_keys}
         conns = [c for c in reader.connections if c.topic in wanted]
-        sync = _Synchroniser(int(round(slop_s * 1e9)), skip_invalid)
+        sync = _Synchroniser(int(round(slop_s * 1e9)), on_invalid)
         messages = reader.messages(connections=conns)
+        read = colors = 0
         while True:
             try:
                 item = next(messages, None)
-                if item is None:
-                    break
-                conn, bag_ns, raw = item
-                msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as exc:
-                raise ValueError(
-                    f'bag {path} is corrupt: {type(exc).__name__}: {exc}') from exc
+            except Exception as exc:  # the storage is damaged: nothing more can be read
+                yield from sync.emit(None)
+                expected = _expected_count(reader, color_topic)
+                raise BagCorruptError(
+                    f'bag {path} is cut off or corrupt after {read} messages: '
+                    f'{type(exc).__name__}: {exc}',
+                    None if expected is None else max(expected - colors, 0)) from exc
+            if item is None:
+                break
+            conn, bag_ns, raw = item
+            read += 1
             topic = conn.topic
-            if topic == GT_SCENE_TOPIC:
-                try:
-                    sync.add_gt(int(bag_ns), 'scene', json.loads(msg.data))
-                except json.JSONDecodeError as exc:
-                    raise ValueError(f'{GT_SCENE_TOPIC} holds invalid JSON: {exc}') from exc
-            elif topic in gt_keys:
-                sync.add_gt(stamp_to_ns(msg.header.stamp), gt_keys[topic], msg)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                if topic == GT_SCENE_TOPIC:
+                    stamp, msg = int(bag_ns), json.loads(msg.data)
+                else:
+                    stamp = stamp_to_ns(msg.header.stamp)
+            except Exception as exc:  # one damaged message; the next ones may be fine
+                message = f'{topic}: cannot decode the message: {type(exc).__name__}: {exc}'
+                if on_invalid is None:
+                    raise ValueError(f'bag {path} is corrupt: {message}') from exc
+                on_invalid(int(bag_ns), 'undecodable message', message)
+                continue
+            if topic in gt_keys:
+                sync.add_gt(stamp, gt_keys[topic], msg)
             elif topic == info_topic:
-                sync.infos.append((stamp_to_ns(msg.header.stamp), msg))
+                sync.infos.append((stamp, msg))
             elif topic == color_topic:
-                sync.add_image(sync.colors, stamp_to_ns(msg.header.stamp), msg)
+                colors += 1
+                sync.add_image(sync.colors, stamp, msg)
             elif topic == depth_topic:
-                sync.add_image(sync.depths, stamp_to_ns(msg.header.stamp), msg)
+                sync.add_image(sync.depths, stamp, msg)
             yield from sync.emit(int(bag_ns))
         yield from sync.emit(None)
     finally:

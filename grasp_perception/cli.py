@@ -3,6 +3,10 @@
 
 Each module defines ``add_arguments(parser)`` and ``main(args) -> int``; modules
 are imported only when their sub-command runs, so `--help` stays fast.
+
+Exit status: what the sub-command returns (0 on success); 1 with a one-line error
+on stderr when it fails on bad input (ValueError); 2 for bad options (argparse);
+130 on Ctrl-C.
 """
 from __future__ import annotations
 
@@ -46,8 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.main(args) or 0)
     except ValueError as exc:
-        print(f'grasp-perception {args.command}: error: {exc}', file=sys.stderr)
-        return 2
+        message = ' '.join(str(exc).split())  # one line, whatever the library said
+        print(f'grasp-perception {args.command}: error: {message}', file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

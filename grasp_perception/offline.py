@@ -9,16 +9,26 @@ with the same parameters file, as ``grasp_perception_node``. Written to ``OUT/``
   ``orientation`` [x, y, z, w] in ``target_frame``, ``position_camera``,
   ``normal_camera``, ``pixel`` [u, v], ``score``), ``rejected`` (``pixel``,
   ``reason``, ``detail``), ``timing_ms``, and ``truth`` when the bag carries
-  synthetic ground truth (see :func:`score_best`).
+  synthetic ground truth (see :func:`score_best`). A frame the node would skip
+  (colour or depth that cannot be decoded, an unknown encoding, a wrong size or data
+  length, no valid depth pixel, an invalid camera_info, no depth within the sync
+  slop) gets ``{stamp, stamp_ns, error, reason}`` instead, and the rest go on.
 - ``bag/``: a rosbag2 (mcap) with the input topics and the node's output topics
   (``<ns>/grasp_perception_node/grasp_pose``, ``grasp_poses``, ``markers``), for
   Foxglove or ``ros2 bag play``.
+
+A bag cut off or corrupt part-way (e.g. a recorder killed before it closed the mcap
+file) is processed up to the damage, with a warning. A summary goes to stderr. Exit
+status: 0 when every frame was processed, 3 (:data:`PARTIAL_EXIT`) when output was
+written but frames were skipped or the bag is damaged, 1 when the bag cannot be read
+at all.
 
 Messages are built with the ``rosbags`` type store; rclpy is not needed.
 """
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import heapq
 import json
 from pathlib import Path
@@ -28,13 +38,16 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .bag import BagFrame, find_rgbd_topics, make_header, read_rgbd_frames, typestore
+from .bag import BagCorruptError, BagFrame, find_rgbd_topics, GT_INSTANCES_TOPIC, make_header
+from .bag import open_bag, read_rgbd_frames, typestore
 from .camera import RigidTransform
 from .config import PipelineConfig
 from .pipeline import GraspPipeline
 from .types import GraspCandidate, PipelineResult, Segmentation
 
 NODE_NAME = 'grasp_perception_node'
+#: Exit status when output was written but frames were skipped or the bag is damaged.
+PARTIAL_EXIT = 3
 _BASE_DEFAULTS = {'string': '', 'bool': False, 'float32': 0.0, 'float64': 0.0}
 
 
@@ -233,8 +246,15 @@ def process_bag(bag: Path, out: Path, *, config: PipelineConfig, color_topic: st
                 depth_topic: str | None = None, info_topic: str | None = None,
                 gt_masks: bool = False, write_bag: bool = True, progress: bool = True
                 ) -> dict:
-    """Process every frame of ``bag`` into ``out``; returns a summary dict."""
-    from rosbags.highlevel import AnyReader
+    """
+    Process every frame of ``bag`` into ``out``; returns a summary dict.
+
+    Bad frames are skipped, each with a JSON line ``{stamp, stamp_ns, error, reason}``;
+    a bag cut off or corrupt part-way gives the frames before the damage. The summary
+    has ``frames`` (processed), ``frames_with_grasp``, ``skipped`` (``{reason: count}``),
+    ``corrupt`` (the damage, or None) and ``lost_frames`` (colour images past the
+    damage, None when unknown), and the topics.
+    """
     from tqdm import tqdm
 
     color_topic, depth_topic, info_topic, total = find_rgbd_topics(
@@ -244,39 +264,59 @@ def process_bag(bag: Path, out: Path, *, config: PipelineConfig, color_topic: st
     out.mkdir(parents=True, exist_ok=True)
     outputs: list[tuple[int, str, str, bytes]] = []
     frames = with_grasp = 0
+    skipped: Counter = Counter()
+    corrupt = lost = None
     truths = []
     store = typestore()
-    frames_iter = read_rgbd_frames(bag, color_topic=color_topic, depth_topic=depth_topic,
-                                   info_topic=info_topic, slop_s=config.node.sync_slop_s)
     with open(out / 'grasps.jsonl', 'w') as jsonl:
-        bar = tqdm(frames_iter, total=total, unit='frame', disable=not progress,
-                   desc='process', file=sys.stderr)
-        for frame in bar:
-            segmentation = None
-            if gt_masks:
-                if frame.gt_instances is None:
-                    raise ValueError(f'--gt-masks: frame at {frame.stamp:.6f} s has no '
-                                     '/ground_truth/instances')
-                segmentation = Segmentation.from_label_image(frame.gt_instances)
-            result = pipeline.process(frame.rgb, frame.depth, frame.intrinsics,
-                                      segmentation=segmentation)
-            line = frame_json(frame, result, config)
-            jsonl.write(json.dumps(line) + '\n')
-            frames += 1
-            with_grasp += bool(result.accepted)
-            if 'truth' in line:
-                truths.append(line['truth'])
-            if write_bag:
-                for topic, msgtype, msg in grasp_messages(frame, result, config,
-                                                          namespace=namespace):
-                    outputs.append((frame.stamp_ns, topic, msgtype,
-                                    bytes(store.serialize_cdr(msg, msgtype))))
-            bar.set_postfix(grasps=len(result.accepted))
+
+        def skip(stamp_ns: int, reason: str, error: str) -> None:
+            skipped[reason] += 1
+            jsonl.write(json.dumps({'stamp': stamp_ns * 1e-9, 'stamp_ns': int(stamp_ns),
+                                    'error': error, 'reason': reason}) + '\n')
+
+        frames_iter = read_rgbd_frames(bag, color_topic=color_topic, depth_topic=depth_topic,
+                                       info_topic=info_topic, slop_s=config.node.sync_slop_s,
+                                       on_invalid=skip)
+        bar = tqdm(total=total, unit='frame', disable=not progress, desc='process',
+                   file=sys.stderr)
+        try:
+            for frame in frames_iter:
+                bar.update(1)
+                segmentation = None
+                if gt_masks:
+                    if frame.gt_instances is None:
+                        skip(frame.stamp_ns, 'no ground truth masks',
+                             f'--gt-masks: no {GT_INSTANCES_TOPIC} for the frame')
+                        continue
+                    segmentation = Segmentation.from_label_image(frame.gt_instances)
+                try:
+                    result = pipeline.process(frame.rgb, frame.depth, frame.intrinsics,
+                                              segmentation=segmentation)
+                except ValueError as exc:
+                    skip(frame.stamp_ns, 'pipeline error', f'pipeline: {exc}')
+                    continue
+                line = frame_json(frame, result, config)
+                jsonl.write(json.dumps(line) + '\n')
+                frames += 1
+                with_grasp += bool(result.accepted)
+                if 'truth' in line:
+                    truths.append(line['truth'])
+                if write_bag:
+                    for topic, msgtype, msg in grasp_messages(frame, result, config,
+                                                              namespace=namespace):
+                        outputs.append((frame.stamp_ns, topic, msgtype,
+                                        bytes(store.serialize_cdr(msg, msgtype))))
+                bar.set_postfix(grasps=len(result.accepted))
+        except BagCorruptError as exc:
+            corrupt, lost = str(exc), exc.lost
+        finally:
+            bar.close()
     if write_bag:
-        _write_bag(Path(bag), out / 'bag', outputs, AnyReader)
-    summary = {'frames': frames, 'frames_with_grasp': with_grasp,
-               'color_topic': color_topic, 'depth_topic': depth_topic,
-               'info_topic': info_topic}
+        _write_bag(Path(bag), out / 'bag', outputs)
+    summary = {'frames': frames, 'frames_with_grasp': with_grasp, 'skipped': dict(skipped),
+               'corrupt': corrupt, 'lost_frames': lost, 'color_topic': color_topic,
+               'depth_topic': depth_topic, 'info_topic': info_topic}
     if truths:
         summary['truth'] = {
             'scored_frames': len(truths),
@@ -288,32 +328,43 @@ def process_bag(bag: Path, out: Path, *, config: PipelineConfig, color_topic: st
     return summary
 
 
-def _write_bag(source: Path, target: Path, outputs: list, any_reader: type) -> None:
+def _until_damage(messages: Iterator) -> Iterator:
+    try:
+        yield from messages
+    except Exception:  # a damaged bag: process_bag reports the damage
+        return
+
+
+def _write_bag(source: Path, target: Path, outputs: list) -> None:
     """Copy ``source``'s messages and merge ``outputs`` in by time into an mcap bag."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     store = typestore()
-    with any_reader([source], default_typestore=store) as reader, \
-            Writer(target, version=Writer.VERSION_LATEST,
-                   storage_plugin=StoragePlugin.MCAP) as writer:
-        conns = {}
-        for conn in reader.connections:
-            if conn.msgtype not in store.types or conn.topic in conns:
-                continue
-            conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype,
-                                                      typestore=store)
-        for _, topic, msgtype, _ in outputs:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-        copied: Iterator = ((t, conn.topic, raw) for conn, t, raw in reader.messages(
-            connections=[c for c in reader.connections if c.topic in conns]))
-        produced = ((t, topic, raw) for t, topic, _, raw in outputs)
-        for t, topic, raw in heapq.merge(copied, produced, key=lambda item: item[0]):
-            writer.write(conns[topic], t, raw)
+    reader = open_bag(source)
+    try:
+        with Writer(target, version=Writer.VERSION_LATEST,
+                    storage_plugin=StoragePlugin.MCAP) as writer:
+            conns = {}
+            for conn in reader.connections:
+                if conn.msgtype not in store.types or conn.topic in conns:
+                    continue
+                conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype,
+                                                          typestore=store)
+            for _, topic, msgtype, _ in outputs:
+                if topic not in conns:
+                    conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            copied: Iterator = ((t, conn.topic, raw) for conn, t, raw in _until_damage(
+                reader.messages(connections=[c for c in reader.connections
+                                             if c.topic in conns])))
+            produced = ((t, topic, raw) for t, topic, _, raw in outputs)
+            for t, topic, raw in heapq.merge(copied, produced, key=lambda item: item[0]):
+                writer.write(conns[topic], t, raw)
+    finally:
+        reader.close()
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``grasp-perception process``."""
+    """Run ``grasp-perception process``; 0, or :data:`PARTIAL_EXIT` when frames were lost."""
     config = PipelineConfig.from_yaml(args.params_file) if args.params_file else PipelineConfig()
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
@@ -329,11 +380,24 @@ def main(args: argparse.Namespace) -> int:
                           depth_topic=args.depth_topic, info_topic=args.info_topic,
                           gt_masks=args.gt_masks, write_bag=not args.no_bag,
                           progress=not args.no_progress)
-    print(f'{summary["frames"]} frames, {summary["frames_with_grasp"]} with a grasp '
-          f'-> {out / "grasps.jsonl"}' + ('' if args.no_bag else f', {out / "bag"}'))
+    skipped = summary['skipped']
+
+    def say(text: str) -> None:
+        print(f'grasp-perception process: {text}', file=sys.stderr)
+
+    if summary['corrupt']:
+        lost = summary['lost_frames']
+        say(f'warning: {summary["corrupt"]}; read up to the damage, '
+            + ('an unknown number of frames' if lost is None else f'{lost} frame(s)')
+            + ' lost')
+    say(f'{summary["frames"]} frames processed, {summary["frames_with_grasp"]} with a grasp, '
+        f'{sum(skipped.values())} skipped'
+        + (' (' + ', '.join(f'{n} {r}' for r, n in sorted(skipped.items())) + ')'
+           if skipped else '')
+        + f' -> {out / "grasps.jsonl"}' + ('' if args.no_bag else f', {out / "bag"}'))
     if 'truth' in summary:
         t = summary['truth']
-        print(f'ground truth: best grasp on an unoccluded highest object in '
-              f'{t["unoccluded_highest"]:.0%} of {t["scored_frames"]} frames, median normal '
-              f'error {t["normal_error_deg_median"]:.2f} deg')
-    return 0
+        say(f'ground truth: best grasp on an unoccluded highest object in '
+            f'{t["unoccluded_highest"]:.0%} of {t["scored_frames"]} frames, median normal '
+            f'error {t["normal_error_deg_median"]:.2f} deg')
+    return PARTIAL_EXIT if skipped or summary['corrupt'] else 0

@@ -282,3 +282,47 @@ def test_eval_command_end_to_end(tmp_path, capsys):
 
     assert strip(again['per_scene']) == strip(
         [r for r in report['per_scene'] if r['set'] == 'medium'])
+
+
+def test_scene_cache_never_unpickles_and_round_trips(tmp_path):
+    import pickle
+
+    marker = tmp_path / 'pwned'
+
+    class Planted:
+        """Creates ``marker`` when unpickled."""
+
+        def __reduce__(self):
+            return (open, (str(marker), 'w'))
+
+    path = eval_run._cache_path(tmp_path, 7, 'easy', 0, True)
+    path.write_bytes(pickle.dumps(Planted()))
+    generated = []
+
+    def generate(**kwargs):
+        generated.append(eval_run.scene_generator()(**kwargs))
+        return generated[-1]
+
+    scene = eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
+    assert not marker.exists()
+    assert len(generated) == 1 and scene is generated[0]
+    # The planted file was replaced by the regenerated scene, which loads back equal.
+    back = eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
+    assert len(generated) == 1
+    for name in ('rgb', 'depth', 'depth_clean', 'instance_ids', 'normals'):
+        got, want = getattr(back, name), getattr(scene, name)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    assert back.ground_truth() == scene.ground_truth()
+    assert back.intrinsics == scene.intrinsics and back.config_overrides() == \
+        scene.config_overrides()
+    np.testing.assert_array_equal(back.objects[0].pose.matrix, scene.objects[0].pose.matrix)
+    # Another version, or a damaged file, is regenerated too.
+    with np.load(path) as data:
+        arrays = dict(data)
+    arrays['meta'] = np.array(arrays['meta'].item().replace('"version": 1', '"version": 0'))
+    np.savez(path, **arrays)
+    eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
+    path.write_bytes(path.read_bytes()[:1000])
+    eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
+    assert len(generated) == 3

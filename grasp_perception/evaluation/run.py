@@ -164,11 +164,7 @@ def evaluate(*, scenes: int, seed: int, segmenter: str = 'depth',
     for set_name in sets:
         col = per_set[set_name]
         for i in range(scenes):
-            scene = _load_scene(cache_dir, seed, set_name, i, noise)
-            if scene is None:
-                scene = generate_scene(rng=scene_rng(seed, set_name, i), difficulty=set_name,
-                                       noise=noise)
-                _save_scene(cache_dir, seed, set_name, i, noise, scene)
+            scene = cached_scene(cache_dir, seed, set_name, i, noise, generate_scene)
             cfg = config.replace(scene.config_overrides())
             truth = metrics.GroundTruth.from_scene(scene)
             given = gt_segmentation(truth) if segmenter == 'gt' else None
@@ -256,6 +252,11 @@ def scene_generator():
     return generate_scene
 
 
+#: Version of the scene cache files; files of another version are regenerated.
+CACHE_VERSION = 1
+_SCENE_ARRAYS = ('rgb', 'depth', 'depth_clean', 'instance_ids', 'normals')
+
+
 def _cache_path(cache_dir, seed: int, set_name: str, index: int, noise: bool) -> Path | None:
     if cache_dir is None:
         return None
@@ -264,29 +265,73 @@ def _cache_path(cache_dir, seed: int, set_name: str, index: int, noise: bool) ->
     # The generator's source (not the writer, synth.py) decides what a seed renders.
     sources = sorted(p for p in sim.glob('*.py') if p.name != 'synth.py')
     digest = hashlib.sha1(b''.join(p.read_bytes() for p in sources))
-    name = f'{set_name}_s{seed}_i{index}_n{int(noise)}_{digest.hexdigest()[:10]}.pkl'
+    name = f'{set_name}_s{seed}_i{index}_n{int(noise)}_{digest.hexdigest()[:10]}.npz'
     return Path(cache_dir) / name
 
 
-def _load_scene(cache_dir, seed: int, set_name: str, index: int, noise: bool):
+def cached_scene(cache_dir, seed: int, set_name: str, index: int, noise: bool, generate):
+    """
+    Return scene ``index`` of ``set_name`` from the cache, else generate and cache it.
+
+    Cache files are ``.npz`` of plain arrays (the images, and the rest as a JSON
+    string), read without pickle: a damaged file, one of another
+    :data:`CACHE_VERSION` or anything else at that path is ignored (with a warning on
+    stderr) and replaced.
+    """
     path = _cache_path(cache_dir, seed, set_name, index, noise)
-    if path is None or not path.is_file():
-        return None
-    import pickle
-    with open(path, 'rb') as f:
-        return pickle.load(f)
+    if path is not None and path.is_file():
+        try:
+            return _load_scene(path)
+        except Exception as exc:  # whatever is there, it is not a scene of ours
+            print(f'eval: ignoring cache file {path}: {type(exc).__name__}: {exc}',
+                  file=sys.stderr)
+    scene = generate(rng=scene_rng(seed, set_name, index), difficulty=set_name, noise=noise)
+    if path is not None:
+        _save_scene(path, scene)
+    return scene
 
 
-def _save_scene(cache_dir, seed: int, set_name: str, index: int, noise: bool, scene) -> None:
-    path = _cache_path(cache_dir, seed, set_name, index, noise)
-    if path is None:
-        return
-    import pickle
+def _load_scene(path: Path):
+    from ..camera import CameraIntrinsics, RigidTransform
+    from ..sim.scene import BinSpec, Scene, SceneObject
+
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(data['meta'].item())
+        if meta.get('version') != CACHE_VERSION:
+            raise ValueError(f'cache version {meta.get("version")}, not {CACHE_VERSION}')
+        arrays = {name: data[name] for name in _SCENE_ARRAYS}
+    objects = [SceneObject(**{**o, 'pose': RigidTransform.from_matrix(o['pose'])})
+               for o in meta['objects']]
+    spec = BinSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta['bin'].items()})
+    return Scene(**arrays, intrinsics=CameraIntrinsics(**meta['intrinsics']),
+                 camera_to_base=RigidTransform.from_matrix(meta['camera_to_base']),
+                 objects=objects, difficulty=meta['difficulty'], seed=meta['seed'], bin=spec,
+                 light_xyz=tuple(meta['light_xyz']), noise=meta['noise'])
+
+
+def _save_scene(path: Path, scene) -> None:
+    from dataclasses import asdict, fields
+    import os
+    import tempfile
+
+    meta = {'version': CACHE_VERSION, 'intrinsics': asdict(scene.intrinsics),
+            'camera_to_base': scene.camera_to_base.matrix,
+            'objects': [{**{f.name: getattr(o, f.name) for f in fields(o)},
+                         'pose': o.pose.matrix} for o in scene.objects],
+            'difficulty': scene.difficulty, 'seed': scene.seed, 'bin': asdict(scene.bin),
+            'light_xyz': scene.light_xyz, 'noise': scene.noise}
+    # Python floats print exactly in JSON; numpy values become plain lists and numbers.
+    text = json.dumps(meta, default=lambda value: value.tolist())
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix('.tmp')
-    with open(tmp, 'wb') as f:
-        pickle.dump(scene, f, protocol=pickle.HIGHEST_PROTOCOL)
-    tmp.replace(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix='.tmp')
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            np.savez(f, meta=np.array(text), **{name: getattr(scene, name)
+                                                for name in _SCENE_ARRAYS})
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
 
 
 def _scene_record(set_name: str, index: int, scene, frame: metrics.FrameScore,

@@ -7,6 +7,11 @@ published as they are (no deserialisation), at their recorded timing scaled by
 topic has N matched subscriptions (DDS discovery takes a few seconds here), so no
 frame is lost to discovery. ``--restamp`` rewrites header stamps to the publish time
 (for latency measurements); colour and depth of one frame keep a common stamp.
+
+A progress line goes to stderr every ``--progress`` seconds (messages published of
+the bag's total, bag time). SIGTERM stops the replay like Ctrl-C, between messages;
+the exit status is then 0 (130 after Ctrl-C). A missing, empty or unreadable bag is a
+one-line error, exit status 1.
 """
 from __future__ import annotations
 
@@ -14,6 +19,8 @@ import argparse
 from collections import OrderedDict
 import importlib
 from pathlib import Path
+import signal
+import sys
 import threading
 import time
 from typing import Callable, Iterator, Sequence
@@ -22,6 +29,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 
 from .conversions import header_stamp_ns, with_header_stamp
+from ..bag import check_bag_path
 
 PublishHook = Callable[[str, bytes, int], None]
 
@@ -80,16 +88,16 @@ class BagPlayer:
         if qos not in ('reliable', 'sensor'):
             raise ValueError(f"qos must be 'reliable' or 'sensor', got {qos!r}")
         self.path = Path(bag)
-        if not self.path.exists():
-            raise ValueError(f'bag {self.path} does not exist')
+        check_bag_path(self.path)
         self.rate = float(rate)
         self.restamp = restamp
         self.on_publish = on_publish
-        self._reader = AnyReader([self.path])
         try:
+            self._reader = AnyReader([self.path])
             self._reader.open()
         except Exception as exc:  # rosbags raises many types for damaged bags
-            raise ValueError(f'cannot open bag {self.path}: {exc}') from exc
+            raise ValueError(f'cannot open bag {self.path}: {type(exc).__name__}: {exc}'
+                             ) from exc
         if not self._reader.is2:
             raise ValueError(f'{self.path} is not a rosbag2')
         available = {c.topic: c.msgtype for c in self._reader.connections}
@@ -127,8 +135,9 @@ class BagPlayer:
         self.published = 0
         # A loop restarts one frame period after the last message, not at once.
         counts = [c.msgcount for c in self._connections]
-        span = self._reader.end_time - self._reader.start_time
-        self.loop_gap_s = span * 1e-9 / max(max(counts, default=1) - 1, 1) / self.rate
+        self.total = sum(counts)
+        self.span_s = (self._reader.end_time - self._reader.start_time) * 1e-9
+        self.loop_gap_s = self.span_s / max(max(counts, default=1) - 1, 1) / self.rate
 
     def flush(self, timeout_s: float = 5.0) -> None:
         """Wait until reliable subscribers acknowledged everything (before exiting)."""
@@ -163,9 +172,16 @@ class BagPlayer:
                 self._stamps.popitem(last=False)
         return with_header_stamp(data, new), new
 
-    def play(self, *, loop: bool = False, stop: threading.Event | None = None) -> int:
-        """Publish the bag with its recorded timing; returns the messages published."""
+    def play(self, *, loop: bool = False, stop: threading.Event | None = None,
+             progress_s: float = 0.0) -> int:
+        """
+        Publish the bag with its recorded timing; returns the messages published.
+
+        With ``progress_s`` > 0, a progress line goes to stderr after the first message,
+        then at most every ``progress_s`` seconds.
+        """
         stop = stop or threading.Event()
+        next_report = 0.0
         while not stop.is_set():
             self._stamps.clear()
             start_wall = time.monotonic()
@@ -190,6 +206,11 @@ class BagPlayer:
                 self.published += 1
                 if self.on_publish is not None:
                     self.on_publish(topic, data, stamp)
+                if progress_s > 0 and time.monotonic() >= next_report:
+                    next_report = time.monotonic() + progress_s
+                    print(f'replay: {sent}/{self.total} messages, bag time '
+                          f'{(log_ns - first_log) * 1e-9:.1f}/{self.span_s:.1f} s',
+                          file=sys.stderr, flush=True)
             if not loop or sent == 0:
                 break
             stop.wait(self.loop_gap_s)
@@ -199,31 +220,49 @@ class BagPlayer:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``grasp-perception replay``."""
     parser.add_argument('bag', help='rosbag2 directory (mcap or sqlite3)')
-    parser.add_argument('--rate', type=float, default=1.0, help='playback speed factor')
-    parser.add_argument('--loop', action='store_true', help='play again from the start')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help='playback speed factor (default: %(default)s)')
+    parser.add_argument('--loop', action='store_true',
+                        help='play again from the start (default: once)')
     parser.add_argument('--topics', nargs='+', metavar='TOPIC',
-                        help='publish only these bag topics')
+                        help='publish only these bag topics (default: all)')
     parser.add_argument('--remap', action='append', metavar='OLD:=NEW', default=[],
-                        help='publish bag topic OLD as NEW (repeatable)')
+                        help='publish bag topic OLD as NEW (repeatable; default: none)')
     parser.add_argument('--wait-subscribers', type=int, default=0, metavar='N',
                         help='before the first message, wait until every published topic '
-                        'has N matched subscribers')
+                        'has N matched subscribers (default: %(default)s, no wait)')
     parser.add_argument('--wait-timeout', type=float, default=60.0, metavar='S',
-                        help='give up waiting for subscribers after S seconds')
+                        help='give up waiting for subscribers after S seconds '
+                        '(default: %(default)s)')
     parser.add_argument('--qos', choices=('reliable', 'sensor'), default='reliable',
-                        help='publisher QoS: reliable, or best-effort sensor data')
+                        help='publisher QoS: reliable, or best-effort sensor data '
+                        '(default: %(default)s)')
     parser.add_argument('--restamp', action='store_true',
-                        help='rewrite header stamps to the publish time')
+                        help='rewrite header stamps to the publish time (default: off)')
+    parser.add_argument('--progress', type=float, default=5.0, metavar='S',
+                        help='a progress line on stderr at most every S seconds, 0 for '
+                        'none (default: %(default)s)')
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the replayer; returns 0, or 1 when subscribers never matched."""
+    """Run the replayer; returns 0 (also after SIGTERM), 1 when subscribers never matched."""
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
     remap = parse_remaps(args.remap)
     if args.wait_subscribers < 0:
         raise ValueError(f'--wait-subscribers {args.wait_subscribers} must be >= 0')
-    rclpy.init(args=[])
+    # rclpy's handlers would invalidate the context under a publish (a traceback);
+    # ours stop the loop between messages instead.
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    caught: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        caught.append(signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = Node('grasp_perception_replay')
     player = None
     try:
@@ -231,21 +270,22 @@ def main(args: argparse.Namespace) -> int:
                            qos=args.qos, restamp=args.restamp)
         log = node.get_logger()
         if args.wait_subscribers and not player.wait_for_subscribers(
-                args.wait_subscribers, timeout_s=args.wait_timeout):
+                args.wait_subscribers, timeout_s=args.wait_timeout, stop=stop) and \
+                not stop.is_set():
             counts = {t: p.get_subscription_count() for t, p in player.publishers.items()}
             log.error(f'subscribers did not match within {args.wait_timeout} s: {counts}')
             return 1
         if player.skipped:
             log.warn(f'message types not installed, not published: {player.skipped}')
         log.info(f'playing {args.bag}: {len(player.publishers)} topics at rate {args.rate}')
-        count = player.play(loop=args.loop)
-        player.flush()
-        log.info(f'published {count} messages')
-        return 0
-    except KeyboardInterrupt:
-        return 130
+        count = player.play(loop=args.loop, stop=stop, progress_s=args.progress)
+        player.flush(timeout_s=1.0 if stop.is_set() else 5.0)
+        log.info(f'published {count} messages' + (' (stopped)' if caught else ''))
+        return 130 if signal.SIGINT in caught else 0
     finally:
         if player is not None:
             player.close()
         node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
