@@ -1,5 +1,6 @@
 """Approximate-time pairing of colour and depth, and the newest-frame slot (no ROS)."""
 import threading
+import time
 
 from grasp_perception.ros.sync import ApproximateTimeSync, LatestSlot, SharedResults
 import pytest
@@ -121,3 +122,13 @@ def test_slot_claim_takes_only_the_untaken_newest():
     assert slot.take(timeout=0.01) is None  # claimed: the worker does not get it
     slot.put('b')
     assert not slot.claim('a') and slot.take(timeout=0.01) == 'b'
+
+
+def test_unpaired_messages_expire_by_arrival_time():
+    sync = ApproximateTimeSync(slop_ns=10, queue_size=10, max_wait_s=0.05)
+    sync.add('color', 10 ** 12, 'far future')  # no depth will ever come near it
+    time.sleep(0.1)
+    assert sync.add('color', 100, 'c100') is None
+    assert sync.stats.dropped == 1 and [e[1] for e in sync._queues['color']] == ['c100']
+    with pytest.raises(ValueError, match='max_wait_s=0 must be > 0'):
+        ApproximateTimeSync(slop_ns=10, max_wait_s=0)

@@ -18,6 +18,7 @@ result of the frame being processed instead of queueing behind each other.
 from __future__ import annotations
 
 from collections import Counter, deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 import difflib
 import itertools
@@ -42,6 +43,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from rclpy.task import Future as RclpyFuture
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -63,6 +65,8 @@ _BUILTIN_PARAMS = ('use_sim_time', 'start_type_description_service')
 _BUILTIN_PREFIXES = ('qos_overrides.',)
 #: Longest a service call waits for a frame someone else is processing (s).
 _RESULT_WAIT_S = 60.0
+#: Service calls answered at once; more wait their turn (a few ms each when shared).
+_SERVICE_CALLERS = 32
 _LOG_MESSAGE_CHARS = 300
 
 
@@ -203,7 +207,11 @@ class GraspPerceptionNode(Node):
         self._markers_pub = self.create_publisher(MarkerArray, '~/markers', out_qos)
         self._debug_pub = self.create_publisher(Image, '~/debug_image', out_qos)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', out_qos)
-        # Reentrant: concurrent callers wait on one computation instead of on each other.
+        # Callers wait in a pool of their own, never in the executor's threads: waiting
+        # there would starve the camera callbacks. Reentrant, so concurrent callers all
+        # wait on one computation instead of on each other.
+        self._callers = ThreadPoolExecutor(max_workers=_SERVICE_CALLERS,
+                                           thread_name_prefix='grasp_service')
         self._service = self.create_service(
             Trigger, '~/compute_grasp', self._on_compute_grasp,
             callback_group=ReentrantCallbackGroup())
@@ -502,17 +510,24 @@ class GraspPerceptionNode(Node):
             self._debug_pub.publish(conv.rgb_to_image(conv.overlay(rgb, result), image_header))
 
     # -- service ----------------------------------------------------------------------
-    def _on_compute_grasp(self, request: Trigger.Request,
-                          response: Trigger.Response) -> Trigger.Response:
-        try:
-            answer = self._answer()
-        except Exception as exc:  # noqa: B902 - a caller always gets an answer
-            self._report_internal(exc)
-            answer = {'error': f'internal error: {type(exc).__name__}: {_clip(exc)}',
-                      'reason': 'internal'}
+    async def _on_compute_grasp(self, request: Trigger.Request,
+                                response: Trigger.Response) -> Trigger.Response:
+        # The executor resumes this coroutine when the pool thread sets the future.
+        done = RclpyFuture(executor=self.executor)
+        done.add_done_callback(lambda _: None)  # setting it then wakes the executor
+        self._callers.submit(lambda: done.set_result(self._safe_answer()))
+        answer = await done
         response.success = 'error' not in answer
         response.message = json.dumps(answer, separators=(',', ':'))
         return response
+
+    def _safe_answer(self) -> dict:
+        try:
+            return self._answer()
+        except Exception as exc:  # noqa: B902 - a caller always gets an answer
+            self._report_internal(exc)
+            return {'error': f'internal error: {type(exc).__name__}: {_clip(exc)}',
+                    'reason': 'internal'}
 
     def _fresh_frame(self) -> RawFrame | dict:
         """Return the newest frame within ``node.service_max_age_s``, or the failure answer."""
@@ -695,6 +710,7 @@ class GraspPerceptionNode(Node):
         """Stop the worker, then destroy the node."""
         self._stop.set()
         self._slot.close()
+        self._callers.shutdown(wait=False, cancel_futures=True)
         if self._worker.is_alive() and threading.current_thread() is not self._worker:
             self._worker.join(timeout=5.0)
         super().destroy_node()

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 import threading
+import time
 from typing import Any, Generic, TypeVar
 
 T = TypeVar('T')
@@ -42,13 +43,19 @@ class ApproximateTimeSync:
         Largest stamp difference of a pair (nanoseconds, >= 0).
     queue_size : int
         Unpaired messages kept per stream (>= 1).
+    max_wait_s : float
+        An unpaired message older than this (by arrival, not stamp) is dropped: its
+        partner is lost, and it should not hold an image's memory for ever.
 
     """
 
     STREAMS = ('color', 'depth')
 
-    def __init__(self, *, slop_ns: int, queue_size: int = 10) -> None:
+    def __init__(self, *, slop_ns: int, queue_size: int = 10, max_wait_s: float = 2.0) -> None:
         """Start with empty queues."""
+        if not max_wait_s > 0:
+            raise ValueError(f'max_wait_s={max_wait_s} must be > 0')
+        self._max_wait_ns = int(max_wait_s * 1e9)
         self._lock = threading.Lock()
         self.stats = SyncStats()
         self._queues: dict[str, deque] = {}
@@ -87,9 +94,14 @@ class ApproximateTimeSync:
                 for q in self._queues.values():
                     q.clear()
                 self._last_pair_ns = None
+            now = time.monotonic_ns()
+            for q in self._queues.values():
+                while q and now - q[0][2] > self._max_wait_ns:
+                    q.popleft()
+                    self.stats.dropped += 1
             queue = self._queues[other]
             best = None
-            for index, (stamp, _) in enumerate(queue):
+            for index, (stamp, _, _) in enumerate(queue):
                 diff = abs(stamp - stamp_ns)
                 if diff <= self.slop_ns and (best is None or diff < best[1]):
                     best = (index, diff)
@@ -97,21 +109,21 @@ class ApproximateTimeSync:
                 # Stamps only grow per stream: what the other stream queued more than the
                 # slop before this message can pair with nothing any more. Dropping it
                 # now keeps the queues (whole images) from sitting full for ever.
-                keep = [(s, it) for s, it in queue if s >= stamp_ns - self.slop_ns]
+                keep = [e for e in queue if e[0] >= stamp_ns - self.slop_ns]
                 self.stats.dropped += len(queue) - len(keep)
                 queue.clear()
                 queue.extend(keep)
                 mine = self._queues[stream]
                 if len(mine) == mine.maxlen:
                     self.stats.dropped += 1
-                mine.append((stamp_ns, item))
+                mine.append((stamp_ns, item, now))
                 return None
-            partner_stamp, partner = queue[best[0]]
+            partner_stamp, partner, _ = queue[best[0]]
             # Discard what can no longer pair: the partner and everything older in both.
             newest = max(stamp_ns, partner_stamp)
             for name in self.STREAMS:
                 q = self._queues[name]
-                keep = [(s, it) for s, it in q if s > newest]
+                keep = [e for e in q if e[0] > newest]
                 self.stats.dropped += len(q) - len(keep) - (1 if name == other else 0)
                 q.clear()
                 q.extend(keep)
