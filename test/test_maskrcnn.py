@@ -7,7 +7,6 @@ loaded through the same files the trainer writes.
 from __future__ import annotations
 
 import dataclasses
-import logging
 
 from grasp_perception.camera import CameraIntrinsics
 from grasp_perception.config import MaskRCNNConfig, SamConfig, SegmentationConfig
@@ -301,17 +300,10 @@ def test_segmenter_rejects_bad_frames(mobilenet_weights):
         seg.segment(rgb, depth, K.scaled(0.5))
 
 
-def test_sam_without_checkpoint_runs_without_sam_and_warns_once(mobilenet_weights, caplog,
-                                                                monkeypatch):
-    monkeypatch.setattr(sam_mod, '_warned_no_checkpoint', False)
-    cfg = _config(mobilenet_weights, sam=SamConfig(enabled=True, checkpoint=''))
-    with caplog.at_level(logging.WARNING):
-        first = build_segmenter(cfg)
-        build_segmenter(cfg)
-    assert first.refiner is None
-    assert sum('without SAM' in r.message for r in caplog.records) == 1
-    rgb, depth = _frame()
-    assert len(first.segment(rgb, depth, K)) > 0
+def test_sam_enabled_needs_a_checkpoint_that_exists(mobilenet_weights):
+    # Running without the refinement that was asked for would hide a deployment mistake.
+    with pytest.raises(sam_mod.SamWeightsError, match='sam.checkpoint is empty'):
+        build_segmenter(_config(mobilenet_weights, sam=SamConfig(enabled=True, checkpoint='')))
     with pytest.raises(sam_mod.SamWeightsError, match='does not exist'):
         build_segmenter(_config(mobilenet_weights, sam=SamConfig(
             enabled=True, checkpoint='/nonexistent/sam_vit_b.pth')))

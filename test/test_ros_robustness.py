@@ -186,13 +186,16 @@ def test_log_lines_stay_few_and_short_under_made_up_encodings(tmp_path, client, 
     try:
         cam.wait_for_node([node])
         color, depth, info = CameraPublisher.frame(scene, next_stamp())
-        for _ in range(200):
+        for _ in range(60):
             color.header = depth.header = info.header = CameraPublisher.header(next_stamp())
             color.encoding = ''.join(rng.choice(list('abcdefghij'), 1000))
-            cam.send(color, depth, info)
-            time.sleep(0.01)
+            try:
+                send_and_settle(client, cam, (color, depth, info), [node],
+                                '/flood/grasp_perception_node')
+            except TimeoutError:
+                pass  # lost in transport
         diag = settled(client, '/flood/grasp_perception_node')
-        assert int(diag['bad_frames']) >= 20, diag
+        assert int(diag['bad_frames']) >= 40, diag
         assert len(diag['last_error']) < 400
     finally:
         node.stop()
@@ -259,3 +262,30 @@ def test_malformed_params_file_is_one_clear_line(tmp_path):
         node.stop()
     out = node.output()
     assert "cannot start: Couldn't parse params file" in out and 'Traceback' not in out
+
+
+def test_stopping_mid_stream_is_quiet(tmp_path, client, scene):
+    node = start_node(tmp_path, 'stop', namespace='/stop')
+    cam = CameraPublisher(client, '/stop')
+    stop = threading.Event()
+
+    def stream():
+        for stamp in itertools.count(10 ** 9, 33_000_000):
+            if stop.is_set():
+                return
+            cam.send(*CameraPublisher.frame(scene, stamp))
+            time.sleep(0.033)
+    streamer = threading.Thread(target=stream)
+    try:
+        cam.wait_for_node([node])
+        streamer.start()
+        wait_until(lambda: int(node_diagnostics(client, '/stop/grasp_perception_node')
+                               .get('frames_processed', 0)) >= 5,
+                   timeout=30, what='frames processed', procs=[node])
+        assert node.stop() == 0  # SIGINT while frames arrive and the worker is busy
+    finally:
+        stop.set()
+        streamer.join(timeout=10)
+        node.stop()
+    out = node.output()
+    assert 'internal error' not in out and 'Traceback' not in out, out[-2000:]

@@ -601,8 +601,8 @@ class GraspPerceptionNode(Node):
     def _report_internal(self, exc: BaseException) -> None:
         """Count and report a bug (never raises: it runs in the worker's last defence)."""
         try:
-            if self._stop.is_set():
-                return  # publishers go away while stopping; nothing is lost
+            if self._stop.is_set() or not self.context.ok():
+                return  # publishers go away while stopping (Ctrl-C); nothing is lost
             text = f'{type(exc).__name__}: {_clip(exc)}'
             with self._stats_lock:
                 self._stats['internal'] += 1
