@@ -29,9 +29,8 @@ def private_domain_id(offset: int) -> int:
 #: Fast DDS profile for 1 MB images over best-effort QoS on one host. With the default
 #: transports, half of the 640x480 frames of a 10 Hz best-effort stream are lost here
 #: (UDP fragments overflow the default socket buffer); a large shared-memory segment
-#: carries them whole. docs/node.md shows the same profile for deployments.
-# The large-data Fast DDS profile the project ships (see the README); tests and the
-# benchmark run from a source checkout, where it lies in config/.
+#: carries them whole (docs/node.md, "Large images over DDS"). Tests and benchmarks
+#: run from a source checkout, where it lies in config/.
 FASTDDS_PROFILE_FILE = Path(__file__).resolve().parents[2] / 'config' / 'fastdds.xml'
 
 
