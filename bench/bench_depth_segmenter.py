@@ -6,8 +6,8 @@ one OpenCV thread (the pipeline's budget is 10 Hz on 2 cores), with the calibrat
 as the pipeline passes it, for the default config and, as baselines run in the same
 process on the same frames (interleaved, so that load on a shared machine hits all
 alike): the same segmenter at full resolution (``downsample=1``) and, with
-``--baseline-ref``, the segmenter as it is in that git revision (its three modules read
-with ``git show``; the rest of the package is the working tree's).
+``--baseline-ref``, the segmenter as it is in that git revision (its modules read with
+``git show``; the rest of the package is the working tree's).
 
     .venv/bin/python bench/bench_depth_segmenter.py --scenes 20 --seed 0
     .venv/bin/python bench/bench_depth_segmenter.py --scenes 10 --baseline-ref HEAD
@@ -32,7 +32,7 @@ from grasp_perception.types import CellGeometry
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ('depth', '_depth_geometry', '_depth_regions')
+MODULES = ('depth', '_depth_geometry', '_depth_regions', '_depth_tuning')
 
 
 def segmenter_at(ref: str, workdir: Path):
@@ -43,8 +43,12 @@ def segmenter_at(ref: str, workdir: Path):
     (target / '__init__.py').write_text('')
     for name in MODULES:
         path = f'grasp_perception/segmentation/{name}.py'
-        text = subprocess.run(['git', 'show', f'{ref}:{path}'], cwd=ROOT, check=True,
-                              capture_output=True, text=True).stdout
+        shown = subprocess.run(['git', 'show', f'{ref}:{path}'], cwd=ROOT,
+                               capture_output=True, text=True)
+        if shown.returncode and name == '_depth_tuning':
+            continue  # older revisions keep their constants in the other modules
+        shown.check_returncode()
+        text = shown.stdout
         # Package-relative imports: siblings from the copy, the rest from the package.
         text = re.sub(r'from \.\.(\w+) import', r'from grasp_perception.\1 import', text)
         text = re.sub(r'from \.(_depth_\w+) import', rf'from {package}.\1 import', text)

@@ -249,26 +249,12 @@ def match_detections(ref: dict, ours: Any) -> dict:
 
 def mask_ap(dataset: Any, detections: dict[int, tuple[np.ndarray, np.ndarray]]) -> float:
     """COCO mask AP@[.5:.95] of ``{image index: (masks, scores)}`` on ``dataset``."""
-    import contextlib
-    import io
-
-    from pycocotools import mask as mask_utils
-    from pycocotools.cocoeval import COCOeval
-    results = []
-    for i, (masks, scores) in detections.items():
-        for m, sc in zip(masks, scores):
-            rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
-            rle['counts'] = rle['counts'].decode('ascii')
-            results.append({'image_id': int(dataset.image_ids[i]), 'category_id': 1,
-                            'segmentation': rle, 'score': float(sc)})
-    if not results:
-        return 0.0
-    with contextlib.redirect_stdout(io.StringIO()):
-        ev = COCOeval(dataset.coco, dataset.coco.loadRes(results), iouType='segm')
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-    return max(float(ev.stats[0]), 0.0)
+    from grasp_perception.evaluation import metrics
+    records = [r for i, (masks, scores) in detections.items()
+               for r in metrics.detection_records(masks, scores, dataset.image_ids[i])]
+    truth = dataset.coco.dataset
+    return metrics.coco_ap(truth['images'], truth['annotations'], records,
+                           min_area_px=0)['AP'] or 0.0
 
 
 def run_agreement(weights: str, data: str, *, min_size: int | None, score_threshold: float,

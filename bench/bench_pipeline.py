@@ -3,8 +3,9 @@ Speed of the grasp pipeline on generated 640x480 bin scenes (prints numbers, no 
 
 1. The geometry stage (grasp point, plane fit, pose, filters) per object and per
    20-object frame, with ground-truth masks, next to a naive baseline whose plane
-   fit is scikit-learn's TheilSenRegressor with default settings (z regressed on
-   x, y in the camera frame, the same K nearest points), measured in this process.
+   fit step (``GraspSteps.plane_fit``) is scikit-learn's TheilSenRegressor with
+   default settings (z regressed on x, y in the camera frame, the same points),
+   measured in this process.
 2. The whole default pipeline (depth segmenter + grasps) per frame: median, p90
    and the implied rate.
 3. The per-stage breakdown, and inside the geometry stage the time of each step.
@@ -15,20 +16,22 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
+from dataclasses import replace
 import os
 import time
 
 from grasp_perception import pipeline as pipeline_module
 from grasp_perception.config import PipelineConfig
 from grasp_perception.evaluation.metrics import GroundTruth
-from grasp_perception.evaluation.run import gt_segmentation, scene_generator, scene_rng
-from grasp_perception.grasping.surface_normal import fit_plane, PlaneFit
+from grasp_perception.evaluation.run import gt_segmentation, scene_rng
+from grasp_perception.grasping import filters as filters_module, pose as pose_module
+from grasp_perception.grasping import steps as steps_module
+from grasp_perception.grasping.steps import GraspSteps
+from grasp_perception.grasping.surface_normal import PlaneFit
 from grasp_perception.pipeline import GraspPipeline
 from grasp_perception.segmentation.base import build_segmenter
+from grasp_perception.sim.scene import generate_scene
 import numpy as np
-
-
-generate_scene = scene_generator()
 
 
 def sklearn_plane(points: np.ndarray, **_) -> PlaneFit:
@@ -53,7 +56,8 @@ def frame_with(n_objects: int, seed: int):
     return scene, PipelineConfig().replace(scene.config_overrides())
 
 
-def geometry_ms(scene, config, seg, *, repeat: int) -> tuple[float, float]:
+def geometry_ms(scene, config, seg, *, repeat: int,
+                steps: GraspSteps | None = None) -> tuple[float, float]:
     """
     Median 'grasps' stage time (ms) of ``repeat`` runs on given masks, and the CPU time.
 
@@ -61,7 +65,7 @@ def geometry_ms(scene, config, seg, *, repeat: int) -> tuple[float, float]:
     few checks around the stage) is what other workers on a shared machine
     disturb least.
     """
-    pipe = GraspPipeline(config)
+    pipe = GraspPipeline(config, steps=steps)
     times, cpu = [], []
     for _ in range(repeat):
         c = time.process_time()
@@ -73,37 +77,40 @@ def geometry_ms(scene, config, seg, *, repeat: int) -> tuple[float, float]:
 
 
 class StepTimer:
-    """Wrap the pipeline module's step functions to time them (restored on exit)."""
+    """Wrap the functions the grasp steps call, where they call them, to time them."""
 
+    # The modules whose functions call these (restored on exit).
+    MODULES = (pipeline_module, steps_module, pose_module, filters_module)
     STEPS = ('mask_centroid', 'fill_small_holes', 'find_hole_pair', 'skeleton_grasp_point',
              'clearest_pixel', 'fallback_grasp_pixels', 'mask_major_axis',
-             'voxel_downsample', 'k_nearest', 'fit_plane', 'image_axis_on_plane',
-             'grasp_pose', 'edge_clearance', 'is_occluded', 'check_workspace', 'check_tilt',
-             'check_bin', 'check_seal')
+             'voxel_downsample', 'k_nearest', 'theil_sen_plane', 'lstsq_plane',
+             'image_axis_on_plane', 'grasp_pose', 'edge_clearance', 'is_occluded',
+             'check_workspace', 'check_tilt', 'check_bin', 'check_seal')
 
     def __init__(self) -> None:
         self.ms: dict[str, list[float]] = defaultdict(list)
-        self._saved: dict[str, object] = {}
+        self._saved: list[tuple[object, str, object]] = []
 
     def __enter__(self) -> 'StepTimer':
-        for name in self.STEPS:
-            fn = getattr(pipeline_module, name, None)
-            if fn is None:
-                continue
-            self._saved[name] = fn
+        for module in self.MODULES:
+            for name in self.STEPS:
+                fn = getattr(module, name, None)
+                if fn is None:
+                    continue
+                self._saved.append((module, name, fn))
 
-            def timed(*a, _fn=fn, _name=name, **kw):
-                t = time.perf_counter()
-                try:
-                    return _fn(*a, **kw)
-                finally:
-                    self.ms[_name].append((time.perf_counter() - t) * 1e3)
-            setattr(pipeline_module, name, timed)
+                def timed(*a, _fn=fn, _name=name, **kw):
+                    t = time.perf_counter()
+                    try:
+                        return _fn(*a, **kw)
+                    finally:
+                        self.ms[_name].append((time.perf_counter() - t) * 1e3)
+                setattr(module, name, timed)
         return self
 
     def __exit__(self, *exc) -> None:
-        for name, fn in self._saved.items():
-            setattr(pipeline_module, name, fn)
+        for module, name, fn in self._saved:
+            setattr(module, name, fn)
 
 
 def main() -> None:
@@ -121,12 +128,9 @@ def main() -> None:
     seg = gt_segmentation(truth)
     n = len(seg)
     ours, ours_cpu = geometry_ms(scene, config, seg, repeat=args.repeat)
-    original = pipeline_module.fit_plane
-    pipeline_module.fit_plane = sklearn_plane
-    try:
-        naive, _ = geometry_ms(scene, config, seg, repeat=1)
-    finally:
-        pipeline_module.fit_plane = original
+    steps = GraspSteps.from_config(config)
+    naive, _ = geometry_ms(scene, config, seg, repeat=1,
+                           steps=replace(steps, plane_fit=sklearn_plane))
     print('\n1. geometry stage (ground-truth masks, 20-object medium scene, '
           f'{n} visible objects)')
     print(f'   ours:                 {ours:8.2f} ms/frame  {ours / n:7.2f} ms/object  '
@@ -140,7 +144,7 @@ def main() -> None:
     pts = np.column_stack([xy, 0.7 + 0.5 * xy[:, 0] + rng.normal(0, 0.001, k)])
     t = time.perf_counter()
     for _ in range(50):
-        fit_plane(pts, n_subsets=config.grasp.theil_sen_subsets, rng=0)
+        steps.plane_fit(pts, config=config.grasp, rng=0)
     ours_fit = (time.perf_counter() - t) / 50 * 1e3
     t = time.perf_counter()
     for _ in range(3):
@@ -177,7 +181,7 @@ def main() -> None:
     for key, v in stages.items():
         print(f'   {key:<14}{np.median(v):8.2f}  (p90 {np.percentile(v, 90):.2f})')
     frames = len(wall)
-    print('   inside the geometry stage (ms per frame, all calls; under fit_plane etc.):')
+    print('   inside the geometry stage (ms per frame, all calls):')
     for name, v in sorted(steps.ms.items(), key=lambda kv: -sum(kv[1])):
         print(f'     {name:<22}{sum(v) / frames:8.2f}  ({len(v) / frames:.1f} calls/frame, '
               f'{np.mean(v):.3f} ms/call)')

@@ -83,6 +83,12 @@
       max_attempts: 4
       # Parts with two interior holes: orientation from the big hole to the small one, grasp point halfway (first paper).
       use_holes: true
+      # Interior holes smaller than this are noise, not part holes (pixels). Range [0.0, 100000.0].
+      hole_min_area_px: 12.0
+      # Roundness (4 pi area / perimeter^2) a hole needs; it rejects slits between touching parts. Range [0.0, 1.0].
+      hole_min_circularity: 0.6
+      # The big hole's area over the small one's; below it the direction between them is ambiguous and the holes are not used. Range [1.0, 100.0].
+      hole_min_size_ratio: 1.15
       # Plane fit for the approach normal. One of theil_sen, lstsq.
       normal_method: "theil_sen"
       # Voxel edge of the downsampling (m); 0 disables. Range [0.0, 0.05].
@@ -91,10 +97,14 @@
       knn_k: 200
       # Nearest voxels of the first, local plane fit; of the K nearest, those on that plane (see surface_tolerance_sigmas) make the final fit. Range [3, 5000].
       knn_k_local: 50
+      # Two fits: the knn_k_local nearest voxels, then those of the knn_k nearest on that local plane (not over a crease onto another face); false: one fit of the knn_k nearest.
+      refine_on_surface: true
       # Depth-noise sigmas (suction.depth_noise_at_1m_m at the grasp range) within which a neighbour lies on the local plane; at least 2 mm. Range [0.5, 100.0].
       surface_tolerance_sigmas: 5.0
       # Random 3-point subsets whose planes are medianed. Range [10, 100000].
       theil_sen_subsets: 300
+      # Refit by least squares the points within 2.5 robust sigmas of the Theil-Sen plane: the robust fit finds the surface, least squares on its inliers is less noisy.
+      theil_sen_refine: true
       # Objects with a smaller mask are rejected (pixels). Range [1, 1000000].
       min_mask_area_px: 200
       # Objects with less valid depth inside the mask are rejected. Range [0.0, 1.0].
@@ -119,7 +129,7 @@
       # Largest angle between the approach axis and straight down in the base frame (deg). Range [0.0, 180.0].
       max_tilt_deg: 45.0
     ranking:
-      # Rank by the object top (95th percentile height of its points, base frame) or by the grasp point height. One of object_top, grasp_point.
+      # Rank by the object top (the ranking.top_percentile height of its points, base frame) or by the grasp point height. One of object_top, grasp_point.
       height: "object_top"
       # Rank objects that something seems to lie over after the others.
       demote_occluded: true
@@ -131,6 +141,10 @@
       occluder_side_fraction: 0.2
       # Nearer surfaces lower than the object's top (ranking height) by more than this do not count as lying over it: beside a tall or tilted object a neighbour can be nearer than the object's low edge (m). Range [0.0, 1.0].
       occluder_below_top_m: 0.02
+      # Surfaces nearer than this to a bin wall's inner face are the wall (or rim), which does not lie over objects (m). Range [0.0, 0.2].
+      occluder_wall_distance_m: 0.01
+      # Percentile of the heights of an object's points that is its top for ranking.height object_top (a robust maximum). Range [50.0, 100.0].
+      top_percentile: 95.0
     frames:
       # Robot base frame (REP-105).
       base_frame: "base_link"

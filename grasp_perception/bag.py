@@ -6,13 +6,13 @@ millimetres, 0 = invalid, REP-118) and ``camera_info`` with one shared header pe
 frame, plus the optional synthetic ground truth on ``/ground_truth/*``.
 
 Reading: :func:`read_rgbd_frames` yields :class:`BagFrame` objects of colour and
-depth synchronised by header stamp (exact, or nearest within a slop), with the
-latest camera_info and any ground truth recorded at that stamp. Both ``mcap`` and
-``sqlite3`` storage are read; an mcap file cut off (no footer) is read up to the
-damage, and :class:`BagCorruptError` follows the frames before it.
+depth paired by header stamp as the node pairs them (:mod:`grasp_perception.sync`),
+with the latest camera_info and any ground truth recorded at that stamp. Both
+``mcap`` and ``sqlite3`` storage are read; an mcap file cut off (no footer) is read
+up to the damage, and :class:`BagCorruptError` follows the frames before it.
 
-The image helpers (:func:`image_to_numpy`, :func:`numpy_to_image`, ...) work on the
-message dataclasses of the rosbags type store, not on rclpy messages.
+Messages are decoded and built by :mod:`grasp_perception.codec`, the node's codec,
+here on the rosbags type store's dataclasses (:data:`CODEC`).
 """
 from __future__ import annotations
 
@@ -27,8 +27,10 @@ import struct
 from typing import Any, Callable, Iterable, Iterator
 import warnings
 
-from grasp_perception.camera import CameraIntrinsics, check_depth, depth_from_millimetres
-from grasp_perception.camera import depth_to_millimetres
+from grasp_perception.camera import CameraIntrinsics
+from grasp_perception.codec import decode_frame, FrameError, image_pixels, MessageCodec
+from grasp_perception.codec import stamp_ns
+from grasp_perception.sync import ApproximateTimeSync
 import numpy as np
 import yaml
 
@@ -44,16 +46,6 @@ GT_INSTANCES_TOPIC = '/ground_truth/instances'
 GT_DEPTH_TOPIC = '/ground_truth/depth'
 GT_NORMALS_TOPIC = '/ground_truth/normals'
 GT_PREFIX = '/ground_truth/'
-
-# encoding -> (numpy dtype, channels)
-ENCODINGS: dict[str, tuple[str, int]] = {
-    'rgb8': ('u1', 3), 'bgr8': ('u1', 3), 'rgba8': ('u1', 4), 'bgra8': ('u1', 4),
-    'mono8': ('u1', 1), '8UC1': ('u1', 1), '8UC3': ('u1', 3),
-    'mono16': ('u2', 1), '16UC1': ('u2', 1), '16UC3': ('u2', 3),
-    '32FC1': ('f4', 1), '32FC3': ('f4', 3),
-}
-COLOR_ENCODINGS = ('rgb8', 'bgr8', 'mono8', 'rgba8', 'bgra8')
-DEPTH_ENCODINGS = ('16UC1', 'mono16', '32FC1')
 
 
 @dataclass
@@ -105,137 +97,68 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_JAZZY)
 
 
-# -- message <-> numpy --------------------------------------------------------------
-
-def make_header(stamp_ns: int, frame_id: str) -> Any:
-    """Build a ``std_msgs/Header`` dataclass with the given stamp (ns) and frame."""
-    types = typestore().types
-    stamp_ns = int(stamp_ns)
-    if stamp_ns < 0:
-        raise ValueError(f'stamp_ns must be >= 0, got {stamp_ns}')
-    time = types['builtin_interfaces/msg/Time'](sec=stamp_ns // 1_000_000_000,
-                                                nanosec=stamp_ns % 1_000_000_000)
-    return types['std_msgs/msg/Header'](stamp=time, frame_id=str(frame_id))
-
-
-def stamp_to_ns(stamp: Any) -> int:
-    """Return the nanoseconds of a ``builtin_interfaces/Time`` dataclass."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def numpy_to_image(array: np.ndarray, encoding: str, *, stamp_ns: int = 0,
-                   frame_id: str = DEFAULT_FRAME_ID) -> Any:
+class RosbagsMessages:
     """
-    Build a rosbags ``sensor_msgs/Image`` of ``array``, little-endian, rows unpadded.
+    :class:`~grasp_perception.codec.MessageFactory` of the rosbags type store's messages.
 
-    Parameters
-    ----------
-    array
-        (H, W) or (H, W, C) array whose dtype and channels fit ``encoding``
-    encoding : str
-        One of :data:`ENCODINGS` (e.g. ``rgb8``, ``16UC1``, ``32FC1``).
-    stamp_ns : int
-        Header stamp, nanoseconds.
-    frame_id : str
-        Header frame.
-
+    Fields not given are zero, empty or default messages; numeric arrays given as lists
+    or bytes become the numpy arrays rosbags serialises.
     """
-    if encoding not in ENCODINGS:
-        raise ValueError(f'unsupported image encoding {encoding!r}; known: {sorted(ENCODINGS)}')
-    dtype, channels = ENCODINGS[encoding]
-    array = np.asarray(array)
-    shape = array.shape if array.ndim == 3 else array.shape + (1,)
-    if array.ndim not in (2, 3) or shape[2] != channels:
-        raise ValueError(f'{encoding} image needs {channels} channel(s), got shape {array.shape}')
-    if array.dtype != np.dtype(dtype):
-        raise ValueError(f'{encoding} image needs dtype {np.dtype(dtype)}, got {array.dtype}')
-    height, width = shape[:2]
-    data = np.ascontiguousarray(array.astype(np.dtype(dtype).newbyteorder('<'), copy=False))
-    return typestore().types[IMAGE_TYPE](
-        header=make_header(stamp_ns, frame_id), height=int(height), width=int(width),
-        encoding=encoding, is_bigendian=0, step=int(width * channels * data.itemsize),
-        data=data.view(np.uint8).reshape(-1))
+
+    def message_class(self, msgtype: str) -> type:
+        """Return the dataclass of ``msgtype``."""
+        return typestore().types[msgtype]
+
+    def __call__(self, msgtype: str, **fields: Any) -> Any:
+        """Build a ``msgtype`` with ``fields``, the others zero or empty."""
+        store = typestore()
+        _, defs = store.fielddefs[msgtype]
+        unknown = set(fields) - {name for name, _ in defs}
+        if unknown:
+            raise ValueError(f'{msgtype} has no field(s) {sorted(unknown)}')
+        values = {}
+        for name, node in defs:
+            dtype = _numeric_array(node)
+            if name not in fields:
+                values[name] = self._default(node, dtype)
+            elif dtype is not None and isinstance(fields[name], (bytes, bytearray)):
+                values[name] = np.frombuffer(fields[name], dtype)
+            elif dtype is not None:
+                values[name] = np.asarray(fields[name], dtype)
+            else:
+                values[name] = fields[name]
+        return store.types[msgtype](**values)
+
+    def _default(self, node: tuple, dtype: np.dtype | None) -> Any:
+        kind, detail = node
+        if kind.name == 'NAME':
+            return self(detail)
+        if kind.name == 'BASE':
+            return {'string': '', 'bool': False, 'float32': 0.0, 'float64': 0.0}.get(
+                detail[0], 0)
+        inner, length = detail
+        if dtype is not None:
+            return np.zeros(length if kind.name == 'ARRAY' else 0, dtype)
+        if kind.name == 'ARRAY':
+            return [self._default(inner, _numeric_array(inner)) for _ in range(length)]
+        return []
 
 
-def image_to_numpy(msg: Any) -> np.ndarray:
-    """
-    Return the pixels of a rosbags ``sensor_msgs/Image`` as a native-endian array.
-
-    Honours ``step`` (row padding) and ``is_bigendian``. Returns (H, W) for one
-    channel, (H, W, C) otherwise, channels in the message's order (no colour swap).
-    """
-    encoding = str(msg.encoding)
-    if encoding not in ENCODINGS:
-        raise ValueError(f'unsupported image encoding {encoding!r}; known: {sorted(ENCODINGS)}')
-    dtype, channels = ENCODINGS[encoding]
-    height, width, step = int(msg.height), int(msg.width), int(msg.step)
-    itemsize = np.dtype(dtype).itemsize
-    row_bytes = width * channels * itemsize
-    if height <= 0 or width <= 0:
-        raise ValueError(f'image has size {width}x{height}')
-    if step < row_bytes:
-        raise ValueError(f'image step {step} is below width*channels*itemsize = {row_bytes}')
-    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
-    if data.size < step * (height - 1) + row_bytes:
-        raise ValueError(
-            f'image data has {data.size} bytes, {encoding} {width}x{height} with step {step} '
-            f'needs {step * (height - 1) + row_bytes}')
-    if data.size < step * height:
-        # The last row's padding may be missing; pad to reshape.
-        data = np.concatenate([data, np.zeros(step * height - data.size, np.uint8)])
-    rows = data[:step * height].reshape(height, step)[:, :row_bytes]
-    order = '>' if msg.is_bigendian else '<'
-    pixels = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(order))
-    pixels = pixels.astype(np.dtype(dtype), copy=False).reshape(height, width, channels)
-    return pixels[:, :, 0] if channels == 1 else pixels
+def _numeric_array(node: tuple) -> np.dtype | None:
+    """Numpy dtype of an array or sequence of numbers (rosbags holds them as numpy arrays)."""
+    kind, detail = node
+    if kind.name not in ('ARRAY', 'SEQUENCE') or detail[0][0].name != 'BASE':
+        return None
+    base = detail[0][1][0]
+    if base in ('byte', 'char', 'octet'):
+        return np.dtype(np.uint8)
+    if base.startswith(('int', 'uint', 'float')):
+        return np.dtype(base)
+    return None  # strings and bools stay lists
 
 
-def color_from_image(msg: Any) -> np.ndarray:
-    """Return (H, W, 3) uint8 RGB of an ``rgb8``/``bgr8``/``mono8``/``rgba8``/``bgra8`` image."""
-    encoding = str(msg.encoding)
-    if encoding not in COLOR_ENCODINGS:
-        raise ValueError(f'colour image encoding {encoding!r} is not one of {COLOR_ENCODINGS}')
-    pixels = image_to_numpy(msg)
-    if encoding == 'mono8':
-        return np.repeat(pixels[:, :, None], 3, axis=2)
-    if encoding.startswith('bgr'):
-        pixels = pixels[:, :, 2::-1]
-    return np.ascontiguousarray(pixels[:, :, :3])
-
-
-def depth_from_image(msg: Any) -> np.ndarray:
-    """Return (H, W) float32 metres, NaN invalid, of a ``16UC1``/``mono16`` or ``32FC1`` image."""
-    encoding = str(msg.encoding)
-    if encoding not in DEPTH_ENCODINGS:
-        raise ValueError(f'depth image encoding {encoding!r} is not one of {DEPTH_ENCODINGS}')
-    pixels = image_to_numpy(msg)
-    if encoding == '32FC1':
-        return check_depth(pixels)
-    return depth_from_millimetres(pixels)
-
-
-def camera_info_msg(intrinsics: CameraIntrinsics, *, stamp_ns: int = 0,
-                    frame_id: str = DEFAULT_FRAME_ID) -> Any:
-    """Build a rosbags ``sensor_msgs/CameraInfo``: K, P, identity R, plumb_bob, zero D."""
-    types = typestore().types
-    k = intrinsics.matrix
-    p = np.zeros((3, 4))
-    p[:, :3] = k
-    roi = types['sensor_msgs/msg/RegionOfInterest'](
-        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    return types[INFO_TYPE](
-        header=make_header(stamp_ns, frame_id), height=int(intrinsics.height),
-        width=int(intrinsics.width), distortion_model='plumb_bob', d=np.zeros(5),
-        k=k.reshape(-1), r=np.eye(3).reshape(-1), p=p.reshape(-1), binning_x=0, binning_y=0,
-        roi=roi)
-
-
-def intrinsics_from_camera_info(msg: Any) -> CameraIntrinsics:
-    """Return the intrinsics of a rosbags ``sensor_msgs/CameraInfo`` (ValueError if degenerate)."""
-    k = np.asarray(msg.k, dtype=np.float64)
-    if k.size != 9:
-        raise ValueError(f'camera_info K has {k.size} values, expected 9')
-    return CameraIntrinsics.from_matrix(k, int(msg.width), int(msg.height))
+#: The codec on rosbags messages.
+CODEC = MessageCodec(RosbagsMessages())
 
 
 # -- writing ----------------------------------------------------------------------------
@@ -319,14 +242,13 @@ def write_rgbd_bag(path: str | Path, frames: Iterable[BagFrame], *,
             conn(topic, msgtype)
         for index, frame in enumerate(frames):
             _check_frame(frame, index)
-            stamp, fid = int(frame.stamp_ns), frame.frame_id
+            stamp = int(frame.stamp_ns)
+            header = CODEC.header(stamp, frame.frame_id)
             msgs = [
-                (info_topic, INFO_TYPE, camera_info_msg(frame.intrinsics, stamp_ns=stamp,
-                                                        frame_id=fid)),
-                (color_topic, IMAGE_TYPE, numpy_to_image(
-                    np.asarray(frame.rgb), 'rgb8', stamp_ns=stamp, frame_id=fid)),
-                (depth_topic, IMAGE_TYPE, numpy_to_image(
-                    depth_to_millimetres(frame.depth), '16UC1', stamp_ns=stamp, frame_id=fid)),
+                (info_topic, INFO_TYPE, CODEC.intrinsics_to_camera_info(frame.intrinsics,
+                                                                        header)),
+                (color_topic, IMAGE_TYPE, CODEC.rgb_to_image(frame.rgb, header)),
+                (depth_topic, IMAGE_TYPE, CODEC.depth_to_image(frame.depth, header)),
             ]
             if frame.ground_truth is not None:
                 text = json.dumps(frame.ground_truth)
@@ -335,16 +257,14 @@ def write_rgbd_bag(path: str | Path, frames: Iterable[BagFrame], *,
                 ids = np.asarray(frame.gt_instances)
                 if ids.size and (ids.min() < 0 or ids.max() > 65535):
                     raise ValueError(f'frame {index}: gt_instances outside 0..65535')
-                msgs.append((GT_INSTANCES_TOPIC, IMAGE_TYPE, numpy_to_image(
-                    ids.astype(np.uint16), '16UC1', stamp_ns=stamp, frame_id=fid)))
+                msgs.append((GT_INSTANCES_TOPIC, IMAGE_TYPE, CODEC.image(
+                    ids.astype(np.uint16), '16UC1', header)))
             if frame.gt_depth is not None:
-                msgs.append((GT_DEPTH_TOPIC, IMAGE_TYPE, numpy_to_image(
-                    np.asarray(frame.gt_depth, np.float32), '32FC1', stamp_ns=stamp,
-                    frame_id=fid)))
+                msgs.append((GT_DEPTH_TOPIC, IMAGE_TYPE, CODEC.image(
+                    np.asarray(frame.gt_depth, np.float32), '32FC1', header)))
             if frame.gt_normals is not None:
-                msgs.append((GT_NORMALS_TOPIC, IMAGE_TYPE, numpy_to_image(
-                    np.asarray(frame.gt_normals, np.float32), '32FC3', stamp_ns=stamp,
-                    frame_id=fid)))
+                msgs.append((GT_NORMALS_TOPIC, IMAGE_TYPE, CODEC.image(
+                    np.asarray(frame.gt_normals, np.float32), '32FC3', header)))
             for topic, msgtype, msg in msgs:
                 writer.write(conn(topic, msgtype), stamp, store.serialize_cdr(msg, msgtype))
             written += 1
@@ -618,74 +538,33 @@ def find_rgbd_topics(path: str | Path, *, color_topic: str | None = None,
 InvalidHook = Callable[[int, str, str], None]
 
 
-class _FrameError(ValueError):
-    """A frame that cannot be processed; ``reason`` is the category of the message."""
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
-def _decode(reason: str, role: str, convert: Callable[[Any], Any], msg: Any) -> Any:
-    try:
-        return convert(msg)
-    except ValueError as exc:
-        raise _FrameError(reason, f'{role}: {exc}') from None
-
-
-class _Synchroniser:
-    """Pairs colour and depth by header stamp; attaches camera_info and ground truth."""
+class _Frames:
+    """Pairs colour and depth as the node does; attaches camera_info and ground truth."""
 
     MAX_PENDING = 64
 
-    def __init__(self, slop_ns: int, on_invalid: InvalidHook | None) -> None:
+    def __init__(self, *, slop_ns: int, queue_size: int, info_topic: str,
+                 on_invalid: InvalidHook | None) -> None:
         self.slop = slop_ns
+        self.info_topic = info_topic
         self.on_invalid = on_invalid
-        self.colors: deque = deque()
-        self.depths: deque = deque()
+        # Bag order is the order in which a replayed bag reaches the node. No expiry by
+        # arrival time: how fast the bag is read must not change the pairs.
+        self.sync = ApproximateTimeSync(slop_ns=slop_ns, queue_size=queue_size,
+                                        max_wait_s=None, on_drop=self._unpaired)
         self.ready: deque = deque()  # (stamp, color_msg, depth_msg)
         self.infos: deque = deque(maxlen=32)  # (stamp, msg)
         self.gt: dict[int, dict] = {}
 
-    def add_image(self, queue: deque, stamp: int, msg: Any) -> None:
-        queue.append((stamp, msg))
-        if len(queue) > 1 and queue[-2][0] > stamp:  # keep sorted by stamp
-            items = sorted(queue, key=lambda item: item[0])
-            queue.clear()
-            queue.extend(items)
-        while len(queue) > self.MAX_PENDING:
-            stamp, _ = queue.popleft()
-            if queue is self.colors:
-                self._unpaired(stamp)
-        self._match(final=False)
+    def add_image(self, stream: str, stamp: int, msg: Any) -> None:
+        pair = self.sync.add(stream, stamp, msg)
+        if pair is not None:
+            self.ready.append(pair)
 
-    def _match(self, final: bool) -> None:
-        while self.colors and (self.depths or final):
-            c_stamp, c_msg = self.colors[0]
-            if not self.depths:  # the bag has ended
-                self.colors.popleft()
-                self._unpaired(c_stamp)
-                continue
-            best = min(range(len(self.depths)), key=lambda i: abs(self.depths[i][0] - c_stamp))
-            d_stamp = self.depths[best][0]
-            # Decide only when no later depth can be closer (or the bag has ended).
-            if d_stamp != c_stamp and not final and self.depths[-1][0] <= c_stamp + self.slop:
-                return
-            self.colors.popleft()
-            if abs(d_stamp - c_stamp) <= self.slop:
-                d_msg = self.depths[best][1]
-                for _ in range(best + 1):
-                    self.depths.popleft()
-                self.ready.append((c_stamp, c_msg, d_msg))
-            else:
-                self._unpaired(c_stamp)
-            while self.depths and self.depths[0][0] < c_stamp - self.slop:
-                self.depths.popleft()
-
-    def _unpaired(self, stamp: int) -> None:
-        if self.on_invalid is not None:
-            self.on_invalid(stamp, 'no depth image', 'no depth image within '
-                            f'{self.slop * 1e-6:g} ms of the colour image')
+    def _unpaired(self, stream: str, stamp: int, _msg: Any) -> None:
+        if stream == 'color' and self.on_invalid is not None:
+            self.on_invalid(stamp, 'no depth image', 'no depth image paired with the colour '
+                            f'image (none left within {self.slop * 1e-6:g} ms)')
 
     def add_gt(self, stamp: int, key: str, value: Any) -> None:
         self.gt.setdefault(stamp, {})[key] = value
@@ -693,20 +572,22 @@ class _Synchroniser:
             del self.gt[min(self.gt)]
 
     def emit(self, now_ns: int | None) -> Iterator[BagFrame]:
-        """Yield ready frames whose stamp is older than bag time ``now_ns`` (None = all)."""
+        """
+        Yield the paired frames older than bag time ``now_ns`` (None: the bag has ended).
+
+        Until then a frame waits for the ground truth and camera_info recorded with it.
+        """
         if now_ns is None:
-            self._match(final=True)
+            self.sync.drain()
         while self.ready:
             stamp = self.ready[0][0]
-            if now_ns is not None and now_ns <= stamp + self.slop and \
-                    len(self.ready) < self.MAX_PENDING:
+            if now_ns is not None and len(self.ready) < self.MAX_PENDING and (
+                    now_ns <= stamp + self.slop or not self.infos):
                 return
-            if not self.infos and now_ns is not None and len(self.ready) < self.MAX_PENDING:
-                return  # wait for the first camera_info
             _, c_msg, d_msg = self.ready.popleft()
             try:
                 frame = self._build(stamp, c_msg, d_msg)
-            except _FrameError as exc:
+            except FrameError as exc:
                 if self.on_invalid is None:
                     raise ValueError(f'frame at stamp {stamp} ns: {exc}') from None
                 self.on_invalid(stamp, exc.reason, str(exc))
@@ -718,24 +599,10 @@ class _Synchroniser:
                 yield frame
 
     def _build(self, stamp: int, c_msg: Any, d_msg: Any) -> BagFrame:
-        """Decode a frame; _FrameError says why it cannot be, as the node would skip it."""
-        if not self.infos:
-            raise _FrameError('no camera_info', f'no camera_info received for the frame at '
-                              f'{stamp} ns')
+        """Decode a frame; FrameError says why it cannot be, as the node would skip it."""
         earlier = [m for s, m in self.infos if s <= stamp + self.slop]
-        info = earlier[-1] if earlier else self.infos[0][1]
-        intrinsics = _decode('bad camera_info', 'camera_info', intrinsics_from_camera_info, info)
-        rgb = _decode('bad colour image', 'colour image', color_from_image, c_msg)
-        depth = _decode('bad depth image', 'depth image', depth_from_image, d_msg)
-        if rgb.shape[:2] != depth.shape:
-            raise _FrameError('size mismatch', f'colour is {rgb.shape[:2]} but depth is '
-                              f'{depth.shape}')
-        if rgb.shape[:2] != intrinsics.shape:
-            raise _FrameError('size mismatch', f'colour is {rgb.shape[:2]} but camera_info '
-                              f'says {intrinsics.shape}')
-        if not np.isfinite(depth).any():
-            raise _FrameError('no valid depth', f'depth image ({d_msg.encoding}) has no valid '
-                              'pixel (all zero or NaN)')
+        info = earlier[-1] if earlier else self.infos[0][1] if self.infos else None
+        rgb, depth, intrinsics = decode_frame(c_msg, d_msg, info, info_source=self.info_topic)
         frame = BagFrame(stamp_ns=stamp, rgb=rgb, depth=depth, intrinsics=intrinsics,
                          frame_id=str(c_msg.header.frame_id))
         gt = self.gt.get(stamp)
@@ -746,15 +613,17 @@ class _Synchroniser:
         for key, dtype in (('instances', np.uint16), ('depth', np.float32),
                            ('normals', np.float32)):
             if key in gt:
-                pixels = _decode('bad ground truth', f'ground truth {key}', image_to_numpy,
-                                 gt[key])
+                try:
+                    pixels = image_pixels(gt[key])
+                except ValueError as exc:
+                    raise FrameError('bad ground truth', f'ground truth {key}: {exc}') from None
                 setattr(frame, f'gt_{key}', pixels.astype(dtype))
         return frame
 
 
 def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                      depth_topic: str | None = None, info_topic: str | None = None,
-                     slop_s: float = 0.02, skip_invalid: bool = False,
+                     slop_s: float = 0.02, queue_size: int = 10, skip_invalid: bool = False,
                      on_invalid: InvalidHook | None = None) -> Iterator[BagFrame]:
     """
     Iterate over the synchronised RGB-D frames of a rosbag2 (mcap or sqlite3).
@@ -766,9 +635,11 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
     color_topic, depth_topic, info_topic : str, optional
         ``None`` finds them from the bag's topic names and types (see
         :func:`find_rgbd_topics`); ambiguity raises ValueError listing the candidates.
-    slop_s : float
-        Colour and depth whose header stamps differ by at most this (s) form a frame;
-        each colour image is paired with the nearest depth image.
+    slop_s, queue_size
+        The node's ``node.sync_slop_s`` and ``node.sync_queue_size``: colour and depth
+        are paired in bag order by the node's rule
+        (:class:`~grasp_perception.sync.ApproximateTimeSync`), so a frame is what the
+        node makes of the bag replayed.
     skip_invalid : bool
         Skip (with a warning) frames that cannot be decoded instead of raising.
     on_invalid : callable, optional
@@ -781,7 +652,7 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
 
     Yields
     ------
-    BagFrame, in stamp order, with the latest camera_info at or before the frame and
+    BagFrame, in bag order, with the latest camera_info at or before the frame and
     the ``/ground_truth/*`` messages of the same stamp when the bag has them.
 
     Raises
@@ -808,7 +679,8 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                    GT_DEPTH_TOPIC: 'depth', GT_NORMALS_TOPIC: 'normals'}
         wanted = {color_topic, depth_topic, info_topic, *gt_keys}
         conns = [c for c in reader.connections if c.topic in wanted]
-        sync = _Synchroniser(int(round(slop_s * 1e9)), on_invalid)
+        sync = _Frames(slop_ns=round(slop_s * 1e9), queue_size=queue_size,
+                       info_topic=info_topic, on_invalid=on_invalid)
         messages = reader.messages(connections=conns)
         read = colors = 0
         while True:
@@ -831,7 +703,7 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                 if topic == GT_SCENE_TOPIC:
                     stamp, msg = int(bag_ns), json.loads(msg.data)
                 else:
-                    stamp = stamp_to_ns(msg.header.stamp)
+                    stamp = stamp_ns(msg.header.stamp)
             except Exception as exc:  # one damaged message; the next ones may be fine
                 message = f'{topic}: cannot decode the message: {type(exc).__name__}: {exc}'
                 if on_invalid is None:
@@ -844,9 +716,9 @@ def read_rgbd_frames(path: str | Path, *, color_topic: str | None = None,
                 sync.infos.append((stamp, msg))
             elif topic == color_topic:
                 colors += 1
-                sync.add_image(sync.colors, stamp, msg)
+                sync.add_image('color', stamp, msg)
             elif topic == depth_topic:
-                sync.add_image(sync.depths, stamp, msg)
+                sync.add_image('depth', stamp, msg)
             yield from sync.emit(int(bag_ns))
         yield from sync.emit(None)
     finally:

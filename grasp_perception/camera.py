@@ -289,23 +289,3 @@ class RigidTransform:
     def apply_vector(self, vectors: np.ndarray) -> np.ndarray:
         """Rotate (..., 3) direction vectors (no translation)."""
         return np.asarray(vectors, dtype=np.float64) @ self.rotation.T
-
-
-def look_at(eye: np.ndarray, target: np.ndarray,
-            up: np.ndarray = (1.0, 0.0, 0.0)) -> RigidTransform:
-    """
-    ``camera_to_base`` of an optical frame at ``eye`` whose +Z looks at ``target``.
-
-    ``up`` is the base-frame direction that should appear towards the top of
-    the image (camera -Y).
-    """
-    eye = np.asarray(eye, dtype=np.float64)
-    z = np.asarray(target, dtype=np.float64) - eye
-    z /= np.linalg.norm(z)
-    y = -np.asarray(up, dtype=np.float64)
-    y = y - z * (y @ z)
-    if np.linalg.norm(y) < 1e-9:
-        raise ValueError(f'up {up} is parallel to the viewing direction')
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    return RigidTransform(np.stack([x, y, z], axis=1), eye)

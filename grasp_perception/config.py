@@ -143,6 +143,15 @@ class GraspConfig:
     use_holes: bool = param(
         True, 'Parts with two interior holes: orientation from the big hole to the small '
         'one, grasp point halfway (first paper).')
+    hole_min_area_px: float = param(
+        12.0, 'Interior holes smaller than this are noise, not part holes (pixels).',
+        min=0.0, max=100000.0)
+    hole_min_circularity: float = param(
+        0.6, 'Roundness (4 pi area / perimeter^2) a hole needs; it rejects slits between '
+        'touching parts.', min=0.0, max=1.0)
+    hole_min_size_ratio: float = param(
+        1.15, "The big hole's area over the small one's; below it the direction between "
+        'them is ambiguous and the holes are not used.', min=1.0, max=100.0)
     normal_method: str = param('theil_sen', 'Plane fit for the approach normal.',
                                choices=('theil_sen', 'lstsq'))
     voxel_size_m: float = param(0.003, 'Voxel edge of the downsampling (m); 0 disables.',
@@ -152,11 +161,18 @@ class GraspConfig:
     knn_k_local: int = param(
         50, 'Nearest voxels of the first, local plane fit; of the K nearest, those on that '
         'plane (see surface_tolerance_sigmas) make the final fit.', min=3, max=5000)
+    refine_on_surface: bool = param(
+        True, 'Two fits: the knn_k_local nearest voxels, then those of the knn_k nearest on '
+        'that local plane (not over a crease onto another face); false: one fit of the '
+        'knn_k nearest.')
     surface_tolerance_sigmas: float = param(
         5.0, 'Depth-noise sigmas (suction.depth_noise_at_1m_m at the grasp range) within '
         'which a neighbour lies on the local plane; at least 2 mm.', min=0.5, max=100.0)
     theil_sen_subsets: int = param(300, 'Random 3-point subsets whose planes are medianed.',
                                    min=10, max=100000)
+    theil_sen_refine: bool = param(
+        True, 'Refit by least squares the points within 2.5 robust sigmas of the Theil-Sen '
+        'plane: the robust fit finds the surface, least squares on its inliers is less noisy.')
     min_mask_area_px: int = param(200, 'Objects with a smaller mask are rejected (pixels).',
                                   min=1, max=1000000)
     min_valid_depth_fraction: float = param(
@@ -196,8 +212,9 @@ class SuctionConfig:
 @dataclass(frozen=True)
 class RankingConfig:
     height: str = param(
-        'object_top', 'Rank by the object top (95th percentile height of its points, base '
-        'frame) or by the grasp point height.', choices=('object_top', 'grasp_point'))
+        'object_top', 'Rank by the object top (the ranking.top_percentile height of its '
+        'points, base frame) or by the grasp point height.',
+        choices=('object_top', 'grasp_point'))
     demote_occluded: bool = param(
         True, 'Rank objects that something seems to lie over after the others.')
     occluder_step_m: float = param(
@@ -215,6 +232,12 @@ class RankingConfig:
         0.02, "Nearer surfaces lower than the object's top (ranking height) by more than this "
         'do not count as lying over it: beside a tall or tilted object a neighbour can be '
         "nearer than the object's low edge (m).", min=0.0, max=1.0)
+    occluder_wall_distance_m: float = param(
+        0.01, "Surfaces nearer than this to a bin wall's inner face are the wall (or rim), "
+        'which does not lie over objects (m).', min=0.0, max=0.2)
+    top_percentile: float = param(
+        95.0, "Percentile of the heights of an object's points that is its top for "
+        'ranking.height object_top (a robust maximum).', min=50.0, max=100.0)
 
 
 @dataclass(frozen=True)

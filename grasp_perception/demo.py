@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .codec import grasp_json, rejection_json
 from .config import PipelineConfig
 from .pipeline import GraspPipeline
 from .sim.scene import generate_scene
@@ -39,9 +40,9 @@ def main(args: argparse.Namespace) -> int:
         'scene': {'seed': args.seed, 'difficulty': args.difficulty,
                   'objects': len(scene.objects)},
         'target_frame': target,
-        'grasps': [c.to_dict(target='base' if config.frames.target_frame else 'camera')
+        'grasps': [grasp_json(c, target='base' if config.frames.target_frame else 'camera')
                    for c in result.accepted],
-        'rejected': [c.to_dict() for c in result.rejected],
+        'rejected': [rejection_json(c) for c in result.rejected],
         'timing_ms': result.timing_ms,
     }
     (out / 'grasps.json').write_text(json.dumps(doc, indent=2))

@@ -5,14 +5,16 @@ Every synchronised colour/depth frame of the bag goes through the same pipeline,
 with the same parameters file, as ``grasp_perception_node``. Written to ``OUT/``:
 
 - ``grasps.jsonl``: one JSON object per frame: ``stamp`` (s), ``frame_id`` (camera
-  frame), ``target_frame``, ``grasps`` (ranked, best first: ``position`` and
-  ``orientation`` [x, y, z, w] in ``target_frame``, ``position_camera``,
-  ``normal_camera``, ``pixel`` [u, v], ``score``), ``rejected`` (``pixel``,
-  ``reason``, ``detail``), ``timing_ms``, and ``truth`` when the bag carries
-  synthetic ground truth (see :func:`score_best`). A frame the node would skip
+  frame), ``target_frame``, ``grasps`` (ranked, best first, as in the node's service
+  answer, :func:`grasp_perception.codec.grasp_json`: ``position`` and ``quaternion``
+  [x, y, z, w] in ``target_frame``, ``rank_height_m``, ``position_camera``,
+  ``normal_camera``, ``pixel`` [u, v]), ``rejected`` (``pixel``, ``reason``,
+  ``detail``), ``timing_ms``, and ``truth`` when the bag carries synthetic ground
+  truth (see :func:`score_best`). Colour and depth are paired as the node pairs them
+  (``node.sync_slop_s``, ``node.sync_queue_size``). A frame the node would skip
   (colour or depth that cannot be decoded, an unknown encoding, a wrong size or data
-  length, no valid depth pixel, an invalid camera_info, no depth within the sync
-  slop) gets ``{stamp, stamp_ns, error, reason}`` instead, and the rest go on.
+  length, no valid depth pixel, an invalid camera_info, a colour image left without
+  depth) gets ``{stamp, stamp_ns, error, reason}`` instead, and the rest go on.
 - ``bag/``: a rosbag2 (mcap) with the input topics and the node's output topics
   (``<ns>/grasp_perception_node/grasp_pose``, ``grasp_poses``, ``markers``), for
   Foxglove or ``ros2 bag play``.
@@ -23,7 +25,7 @@ status: 0 when every frame was processed, 3 (:data:`PARTIAL_EXIT`) when output w
 written but frames were skipped or the bag is damaged, 1 when the bag cannot be read
 at all.
 
-Messages are built with the ``rosbags`` type store; rclpy is not needed.
+Messages are built by the node's codec on the ``rosbags`` type store; rclpy is not needed.
 """
 from __future__ import annotations
 
@@ -38,17 +40,16 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .bag import BagCorruptError, BagFrame, find_rgbd_topics, GT_INSTANCES_TOPIC, make_header
+from .bag import BagCorruptError, BagFrame, CODEC, find_rgbd_topics, GT_INSTANCES_TOPIC
 from .bag import open_bag, read_rgbd_frames, typestore
-from .camera import RigidTransform
+from .codec import grasp_json, rejection_json, resolve_target
 from .config import PipelineConfig
 from .pipeline import GraspPipeline
-from .types import GraspCandidate, PipelineResult, Segmentation
+from .types import PipelineResult, Segmentation
 
 NODE_NAME = 'grasp_perception_node'
 #: Exit status when output was written but frames were skipped or the bag is damaged.
 PARTIAL_EXIT = 3
-_BASE_DEFAULTS = {'string': '', 'bool': False, 'float32': 0.0, 'float64': 0.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,40 +71,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # -- results as JSON ------------------------------------------------------------------------
 
-def target_of(config: PipelineConfig, camera_frame: str) -> tuple[str, str]:
-    """``('base'|'camera', frame_id)`` of the poses, as the node resolves ``target_frame``."""
-    frames = config.frames
-    if not frames.target_frame or frames.target_frame == camera_frame:
-        return 'camera', camera_frame
-    if frames.target_frame == frames.base_frame:
-        return 'base', frames.target_frame
-    raise ValueError(f'frames.target_frame={frames.target_frame!r} is neither '
-                     f'frames.base_frame {frames.base_frame!r} nor the camera frame '
-                     f'{camera_frame!r}')
-
-
-def _floats(values: Any) -> list[float]:
-    return [float(v) for v in values]
-
-
-def grasp_json(candidate: GraspCandidate, target: str) -> dict:
-    """JSON of one accepted candidate with its pose in the ``target`` ('base'/'camera')."""
-    pose = candidate.pose_base if target == 'base' else candidate.pose_camera
-    return {'position': _floats(pose.translation), 'orientation': _floats(pose.quaternion),
-            'position_camera': _floats(candidate.position_camera),
-            'normal_camera': _floats(candidate.normal_camera),
-            'pixel': _floats(candidate.pixel), 'score': float(candidate.score)}
-
-
 def frame_json(frame: BagFrame, result: PipelineResult, config: PipelineConfig) -> dict:
     """Build the JSON line of one processed frame."""
-    kind, target = target_of(config, frame.frame_id)
+    kind, target = resolve_target(config.frames, frame.frame_id)
     out = {'stamp': frame.stamp_ns * 1e-9, 'stamp_ns': int(frame.stamp_ns),
            'frame_id': frame.frame_id, 'target_frame': target,
-           'grasps': [grasp_json(c, kind) for c in result.accepted],
-           'rejected': [{'pixel': [float(v) if np.isfinite(v) else None for v in c.pixel],
-                         'reason': c.reason.value, 'detail': c.detail}
-                        for c in result.rejected],
+           'grasps': [grasp_json(c, target=kind) for c in result.accepted],
+           'rejected': [rejection_json(c) for c in result.rejected],
            'timing_ms': {k: round(float(v), 3) for k, v in result.timing_ms.items()}}
     truth = score_best(frame, result)
     if truth is not None:
@@ -151,86 +125,21 @@ def score_best(frame: BagFrame, result: PipelineResult, *, height_tolerance_m: f
 
 # -- results as rosbags messages ------------------------------------------------------------
 
-def default_message(msgtype: str) -> Any:
-    """Build a rosbags message of ``msgtype`` with every field zero, empty or default."""
-    store = typestore()
-    _, fields = store.fielddefs[msgtype]
-    values = {name: _default_value(store, node) for name, node in fields}
-    return store.types[msgtype](**values)
-
-
-def _default_value(store: Any, node: tuple) -> Any:
-    kind, detail = node
-    name = getattr(kind, 'name', str(kind))
-    if name == 'NAME':
-        return default_message(detail)
-    if name == 'BASE':
-        base = detail[0]
-        return _BASE_DEFAULTS.get(base, 0)
-    inner, length = detail
-    if getattr(inner[0], 'name', '') == 'BASE' and inner[1][0] not in ('string', 'bool'):
-        return np.zeros(length if name == 'ARRAY' else 0, dtype=_numpy_type(inner[1][0]))
-    if name == 'ARRAY':
-        return [_default_value(store, inner) for _ in range(length)]
-    return []
-
-
-def _numpy_type(base: str) -> Any:
-    return {'float32': np.float32, 'float64': np.float64, 'byte': np.uint8,
-            'char': np.uint8, 'octet': np.uint8}.get(base, np.dtype(base) if base[:3] in (
-                'int', 'uin') else np.float64)
-
-
-def _pose_msg(pose: RigidTransform) -> Any:
-    msg = default_message('geometry_msgs/msg/Pose')
-    msg.position.x, msg.position.y, msg.position.z = _floats(pose.translation)
-    q = pose.quaternion
-    (msg.orientation.x, msg.orientation.y, msg.orientation.z,
-     msg.orientation.w) = _floats(q)
-    return msg
-
-
 def grasp_messages(frame: BagFrame, result: PipelineResult, config: PipelineConfig, *,
                    namespace: str) -> list[tuple[str, str, Any]]:
     """``(topic, msgtype, message)`` the node would publish for this frame."""
-    kind, target = target_of(config, frame.frame_id)
-    poses = [c.pose_base if kind == 'base' else c.pose_camera for c in result.accepted]
+    kind, target = resolve_target(config.frames, frame.frame_id)
+    header = CODEC.header(frame.stamp_ns, target)
+    accepted = result.accepted
     prefix = f'{namespace.rstrip("/")}/{NODE_NAME}'
     out = []
-    if poses:
-        msg = default_message('geometry_msgs/msg/PoseStamped')
-        msg.header = make_header(frame.stamp_ns, target)
-        msg.pose = _pose_msg(poses[0])
-        out.append((f'{prefix}/grasp_pose', 'geometry_msgs/msg/PoseStamped', msg))
-    array = default_message('geometry_msgs/msg/PoseArray')
-    array.header = make_header(frame.stamp_ns, target)
-    array.poses = [_pose_msg(p) for p in poses]
-    out.append((f'{prefix}/grasp_poses', 'geometry_msgs/msg/PoseArray', array))
-    markers = default_message('visualization_msgs/msg/MarkerArray')
-    clear = default_message('visualization_msgs/msg/Marker')
-    clear.header, clear.ns, clear.action = make_header(frame.stamp_ns, target), 'grasps', 3
-    markers.markers = [clear]
-    store = typestore().types
-    for rank, pose in enumerate(poses):
-        tip = pose.translation
-        tail = tip - 0.06 * pose.rotation[:, 2]
-        shade = rank / max(len(poses) - 1, 1)
-        arrow = default_message('visualization_msgs/msg/Marker')
-        arrow.header, arrow.ns, arrow.id = make_header(frame.stamp_ns, target), 'grasps', 2 * rank
-        arrow.type, arrow.action = 0, 0
-        arrow.pose.orientation.w = 1.0
-        arrow.points = [store['geometry_msgs/msg/Point'](*_floats(p)) for p in (tail, tip)]
-        arrow.scale.x, arrow.scale.y, arrow.scale.z = 0.004, 0.008, 0.012
-        arrow.color = store['std_msgs/msg/ColorRGBA'](float(shade), 1.0 - 0.7 * shade, 0.1, 1.0)
-        label = default_message('visualization_msgs/msg/Marker')
-        label.header, label.ns = make_header(frame.stamp_ns, target), 'grasps'
-        label.id, label.type, label.text = 2 * rank + 1, 9, str(rank + 1)
-        label.pose.position.x, label.pose.position.y, label.pose.position.z = _floats(tail)
-        label.pose.orientation.w = 1.0
-        label.scale.z = 0.02
-        label.color = store['std_msgs/msg/ColorRGBA'](1.0, 1.0, 1.0, 1.0)
-        markers.markers += [arrow, label]
-    out.append((f'{prefix}/markers', 'visualization_msgs/msg/MarkerArray', markers))
+    if accepted:
+        out.append((f'{prefix}/grasp_pose', 'geometry_msgs/msg/PoseStamped',
+                    CODEC.pose_stamped(accepted[0], header, target=kind)))
+    out.append((f'{prefix}/grasp_poses', 'geometry_msgs/msg/PoseArray',
+                CODEC.pose_array(accepted, header, target=kind)))
+    out.append((f'{prefix}/markers', 'visualization_msgs/msg/MarkerArray',
+                CODEC.markers(accepted, header, target=kind)))
     return out
 
 
@@ -277,7 +186,7 @@ def process_bag(bag: Path, out: Path, *, config: PipelineConfig, color_topic: st
 
         frames_iter = read_rgbd_frames(bag, color_topic=color_topic, depth_topic=depth_topic,
                                        info_topic=info_topic, slop_s=config.node.sync_slop_s,
-                                       on_invalid=skip)
+                                       queue_size=config.node.sync_queue_size, on_invalid=skip)
         bar = tqdm(total=total, unit='frame', disable=not progress, desc='process',
                    file=sys.stderr)
         try:

@@ -1,33 +1,33 @@
 """
 One RGB-D frame in, ranked suction grasps out, with per-stage timings.
 
-Per object (second paper, II-A): mask centroid projected onto the skeleton of
-(mask AND valid depth), or the point halfway between two holes (first paper);
-back-projection of the object's depth, voxel downsampling, the K nearest points
-to the grasp point, a Theil-Sen plane giving the approach normal; then the pose,
-the filters (when the seal or tilt check fails, up to ``grasp.max_attempts`` - 1
-further interior points of the object are tried; when the cup does not fit at the
-grasp pixel, the mask's widest spot), and ranking by height in the
-base frame, objects something seems to lie on last.
+Per object (second paper, II-A; the steps are in :mod:`.grasping.steps`): the
+grasp pixel, which is the mask centroid projected onto the skeleton of (mask AND
+valid depth), or the point halfway between two holes (first paper); the surface
+points (back-projection of the object's depth, voxel downsampling, the K nearest
+points to the grasp point); the normal fit (a Theil-Sen plane); the pose; the
+filters; when one rejects the grasp, the retries (when the seal or tilt check
+fails, up to ``grasp.max_attempts`` - 1 further interior points of the object;
+when the cup does not fit at the grasp pixel, the mask's widest spot); and
+ranking by height in the base frame, objects something seems to lie on last.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import replace
+from functools import partial
 import time
+from typing import NamedTuple
 
-import cv2
 import numpy as np
 
-from .camera import backproject_depth, CameraIntrinsics, check_depth, RigidTransform
+from .camera import CameraIntrinsics, check_depth, RigidTransform
 from .config import PipelineConfig
-from .grasping.filters import (can_occlude, check_bin, check_seal, check_tilt, check_workspace,
-                               is_occluded)
-from .grasping.grasp_point import (clearest_pixel, edge_clearance, fallback_grasp_pixels,
-                                   fill_small_holes, mask_centroid, skeleton_grasp_point)
-from .grasping.order_statistics import median
-from .grasping.orientation import find_hole_pair, mask_major_axis
-from .grasping.pose import grasp_pose, image_axis_on_plane
-from .grasping.surface_normal import fit_plane, k_nearest, voxel_downsample
+from .grasping.filters import can_occlude, first_failed_filter, is_occluded
+from .grasping.grasp_point import edge_clearance
+from .grasping.orientation import mask_major_axis
+from .grasping.pose import pose_on_plane
+from .grasping.steps import (fit_normal, GraspAttempt, GraspPixels, GraspSteps, ObjectCrop,
+                             surface_points)
 from .segmentation.base import build_segmenter, Segmenter
 from .types import CellGeometry, GraspCandidate, PipelineResult, RejectReason, Segmentation
 
@@ -48,22 +48,12 @@ def check_rgb(rgb: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return rgb
 
 
-# Rejections that the object's other interior points may avoid (a grasp too near
-# the mask edge has its own retry, at the mask's widest spot).
-_RETRY_REASONS = (RejectReason.SEAL, RejectReason.TILT)
+class _Frame(NamedTuple):
+    """What every object of a frame reads."""
 
-
-@dataclass(frozen=True)
-class _ObjectCrop:
-    """One object's mask bounding box and what every grasp attempt on it reads."""
-
-    mask: np.ndarray          # (H, W) bool, full frame
-    box: tuple                # (x0, y0, x1, y1) pixels of the crop in the frame
-    m: np.ndarray             # mask, cropped
-    d: np.ndarray             # depth (m, NaN invalid), cropped
-    valid: np.ndarray         # m & finite depth
-    k: CameraIntrinsics       # intrinsics of the crop
-    z_med: float              # median range of the object (m)
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    camera_to_base: RigidTransform
 
 
 class GraspPipeline:
@@ -76,13 +66,16 @@ class GraspPipeline:
         PipelineConfig
     segmenter : Segmenter, optional
         Overrides the segmenter the config names (built once, here).
+    steps : GraspSteps, optional
+        Overrides the grasp steps the config names (:mod:`.grasping.steps`).
 
     """
 
     def __init__(self, config: PipelineConfig | None = None, *,
-                 segmenter: Segmenter | None = None) -> None:
+                 segmenter: Segmenter | None = None, steps: GraspSteps | None = None) -> None:
         self.config = config or PipelineConfig()
         self._segmenter = segmenter
+        self.steps = steps or GraspSteps.from_config(self.config)
         self.camera_to_base = camera_to_base_from_config(self.config)
 
     @property
@@ -132,274 +125,108 @@ class GraspPipeline:
         timing['segmentation'] = (time.perf_counter() - t) * 1e3
         t = time.perf_counter()
         rng = np.random.default_rng(self.config.grasp.seed)
-        candidates = [self._grasp_for(i, mask, depth, intrinsics, cam_to_base, rng)
+        frame = _Frame(depth, intrinsics, cam_to_base)
+        candidates = [self._grasp_for(i, mask, frame, rng)
                       for i, mask in enumerate(segmentation.masks)]
         timing['grasps'] = (time.perf_counter() - t) * 1e3
         # Highest first (second paper); objects something lies on go last.
         accepted = sorted((c for c in candidates if c.accepted),
-                          key=lambda c: (c.occluded, -c.score))
+                          key=lambda c: (c.occluded, -c.rank_height_m))
         rejected = [c for c in candidates if not c.accepted]
         timing['total'] = (time.perf_counter() - t0) * 1e3
         return PipelineResult(segmentation, accepted, rejected, timing)
 
     # -- one object -----------------------------------------------------------------
-    def _grasp_for(self, index: int, mask: np.ndarray, depth: np.ndarray,
-                   intrinsics: CameraIntrinsics, cam_to_base: RigidTransform,
+    def _grasp_for(self, index: int, mask: np.ndarray, frame: _Frame,
                    rng: np.random.Generator) -> GraspCandidate:
-        cfg = self.config
-        g = cfg.grasp
-        cand = GraspCandidate(instance=index, pixel=np.full(2, np.nan))
-
-        def reject(reason: RejectReason, detail: str) -> GraspCandidate:
-            cand.reason, cand.detail = reason, detail
-            return cand
-
-        # Work in the mask's bounding box (1 px border for the distance
-        # transforms): full-frame operations per object dominated the cost.
-        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
-        if w == 0 or h == 0:
-            return reject(RejectReason.SMALL_MASK, f'0 px < {g.min_mask_area_px}')
-        x0, y0 = max(x - 1, 0), max(y - 1, 0)
-        x1, y1 = min(x + w + 1, mask.shape[1]), min(y + h + 1, mask.shape[0])
-        offset = np.array([x0, y0], dtype=np.float64)
-        m = mask[y0:y1, x0:x1]
-        d = depth[y0:y1, x0:x1]
-        k = CameraIntrinsics(fx=intrinsics.fx, fy=intrinsics.fy, cx=intrinsics.cx - x0,
-                             cy=intrinsics.cy - y0, width=x1 - x0, height=y1 - y0)
-        area = int(np.count_nonzero(m))
-        cand.mask_area_px = area
-        centroid = mask_centroid(m)
-        cand.pixel = centroid + offset
-        if area < g.min_mask_area_px:
-            return reject(RejectReason.SMALL_MASK, f'{area} px < {g.min_mask_area_px}')
-        valid = m & np.isfinite(d)
-        n_valid = int(np.count_nonzero(valid))
-        if n_valid < max(3, g.min_valid_depth_fraction * area):
-            return reject(RejectReason.LOW_VALID_DEPTH,
-                          f'{n_valid} of {area} mask pixels have depth')
-        # The median range of a large object needs no more than ~2000 samples.
-        z_med = median(d[valid][::max(1, n_valid // 2000)])
-        cup_px = cfg.suction.cup_radius_m * k.fx / z_med
-        min_clear = (g.min_edge_distance_px or cup_px) + g.edge_margin_px
-        # Pinhole dropouts inside the mask are not edges: fill holes smaller than
-        # the cup so the skeleton is not pushed towards the boundary (nothing to
-        # fill when every mask pixel has depth).
-        region = valid if n_valid == area else (
-            fill_small_holes(valid, max_area_px=int(np.pi * cup_px ** 2)) & m)
-
-        # Grasp pixel and 2-D orientation.
-        holes = find_hole_pair(m) if g.use_holes else None
-        axis_2d = None
-        pixel = None
-        if holes is not None:
-            hp = holes.grasp_pixel
-            if valid[int(round(hp[1])), int(round(hp[0]))]:
-                pixel, axis_2d = hp, holes.axis
-        if pixel is None:
-            if g.grasp_point == 'centroid':
-                pixel = centroid
-            else:
-                pixel = skeleton_grasp_point(m, valid=region, min_clearance_px=min_clear,
-                                             centroid=centroid)
-        if pixel is None:
-            return reject(RejectReason.NO_GRASP_POINT, 'empty skeleton')
-        pixel = np.asarray(pixel, dtype=np.float64)
-        crop = _ObjectCrop(mask, (x0, y0, x1, y1), m, d, valid, k, z_med)
-        first = self._grasp_at(crop, cand, pixel, axis_2d, depth, intrinsics, cam_to_base, rng)
-        if g.max_attempts < 2:
+        """Grasp one object: the first grasp pixel, then the retries its rejection allows."""
+        g = self.config.grasp
+        obj = ObjectCrop.cut(mask, frame.depth, frame.intrinsics)
+        if obj is None:
+            return GraspCandidate(instance=index, pixel=np.full(2, np.nan),
+                                  reason=RejectReason.SMALL_MASK,
+                                  detail=f'0 px < {g.min_mask_area_px}')
+        unfit = GraspCandidate(instance=index, pixel=obj.to_frame(obj.centroid),
+                               mask_area_px=obj.area)
+        if obj.area < g.min_mask_area_px:
+            return replace(unfit, reason=RejectReason.SMALL_MASK,
+                           detail=f'{obj.area} px < {g.min_mask_area_px}')
+        if obj.n_valid < max(3, g.min_valid_depth_fraction * obj.area):
+            return replace(unfit, reason=RejectReason.LOW_VALID_DEPTH,
+                           detail=f'{obj.n_valid} of {obj.area} mask pixels have depth')
+        pixels = GraspPixels(obj, self.config, self.steps.grasp_pixel)
+        attempt = pixels.first()
+        if attempt is None:
+            return replace(unfit, reason=RejectReason.NO_GRASP_POINT, detail='empty skeleton')
+        first = self._grasp_at(index, obj, attempt, frame, rng)
+        if first.accepted:
             return first
-
-        def retry_at(attempt: int, alt: np.ndarray, **kwargs) -> GraspCandidate:
-            retry = GraspCandidate(instance=index, pixel=alt + offset, mask_area_px=area,
-                                   attempt=attempt)
-            return self._grasp_at(crop, retry, alt, axis_2d, depth, intrinsics, cam_to_base,
-                                  rng, **kwargs)
-
-        if first.reason is RejectReason.NEAR_EDGE:
-            # The skeleton point of a thin part (a ring, a bracket's arm) may sit
-            # where it narrows, or where depth dropouts pulled the skeleton off
-            # the mask's middle: the cup may still fit where the part is widest.
-            # No disc wider than the mask's area fits (most small fragments).
-            needed = (g.min_edge_distance_px or cup_px) + g.widest_edge_margin_px
-            if np.sqrt(area / np.pi) < needed:
-                return first
-            widest = clearest_pixel(m, valid=valid, centroid=centroid)
-            if widest is None or widest[1] < edge_clearance(m, pixel) + 0.5:
-                return first
-            # The widest spot of a mask that bled over a few pixels is where it
-            # bled, so the retry keeps a wider margin from the edge.
-            retry = retry_at(1, widest[0], edge_margin_px=g.widest_edge_margin_px)
-            return retry if retry.accepted else first
-        if first.reason not in _RETRY_REASONS:
-            return first
-        # A cup that does not seal or is too tilted at the first point (a crease,
-        # a step between merged objects, a curved side) may fit elsewhere on the
-        # object: try other interior points, nearest the centroid first.
-        others = fallback_grasp_pixels(region, centroid=centroid, tried=pixel,
-                                       min_clearance_px=min_clear, spacing_px=2.0 * cup_px,
-                                       count=g.max_attempts - 1)
-        for attempt, alt in enumerate(others, start=1):
-            retry = retry_at(attempt, alt)
-            if retry.accepted:
-                return retry
+        for retry in pixels.retries(attempt, first.reason):
+            candidate = self._grasp_at(index, obj, retry, frame, rng)
+            if candidate.accepted:
+                return candidate
         return first
 
-    def _grasp_at(self, crop: _ObjectCrop, cand: GraspCandidate, pixel: np.ndarray,
-                  axis_2d: np.ndarray | None, depth: np.ndarray, intrinsics: CameraIntrinsics,
-                  cam_to_base: RigidTransform, rng: np.random.Generator, *,
-                  edge_margin_px: float | None = None) -> GraspCandidate:
-        """
-        Fit, pose and filter one grasp ``pixel`` (crop coordinates) of an object.
-
-        ``edge_margin_px`` overrides ``grasp.edge_margin_px``.
-        """
+    def _grasp_at(self, index: int, obj: ObjectCrop, attempt: GraspAttempt, frame: _Frame,
+                  rng: np.random.Generator) -> GraspCandidate:
+        """Surface points, normal fit, pose, filters and ranking height of one attempt."""
         cfg = self.config
         g = cfg.grasp
-        m, d, valid, k, z_med = crop.m, crop.d, crop.valid, crop.k, crop.z_med
-        cand.pixel = pixel + np.array(crop.box[:2], dtype=np.float64)
-
-        def reject(reason: RejectReason, detail: str) -> GraspCandidate:
-            cand.reason, cand.detail = reason, detail
-            return cand
-
+        pixel, crop_intrinsics = attempt.pixel, obj.crop_intrinsics
+        cand = GraspCandidate(instance=index, pixel=obj.to_frame(pixel), mask_area_px=obj.area,
+                              attempt=attempt.index)
         # The cup must fit on the mask at the grasp point's own depth; checked before
         # the plane fit because it is the most common rejection and cheap.
-        u, v = int(round(pixel[0])), int(round(pixel[1]))
-        query_z = float(d[v, u]) if valid[v, u] else z_med
-        margin = g.edge_margin_px if edge_margin_px is None else edge_margin_px
-        min_clear_here = ((g.min_edge_distance_px or cfg.suction.cup_radius_m * k.fx / query_z)
-                          + margin)
-        clearance = edge_clearance(m, pixel)
-        if clearance < min_clear_here:
-            return reject(RejectReason.NEAR_EDGE,
-                          f'{clearance:.1f} px from the mask edge (< {min_clear_here:.1f})')
+        query_z = obj.depth_at(pixel)
+        min_clearance = ((g.min_edge_distance_px
+                          or obj.cup_radius_px(cfg.suction.cup_radius_m, query_z))
+                         + attempt.edge_margin_px)
+        clearance = edge_clearance(obj.crop_mask, pixel)
+        if clearance < min_clearance:
+            return replace(cand, reason=RejectReason.NEAR_EDGE,
+                           detail=f'{clearance:.1f} px from the mask edge '
+                                  f'(< {min_clearance:.1f})')
 
-        # Only the object's points near the grasp pixel are back-projected: the
-        # window grows until it holds twice K voxels (or a smaller one provably
-        # holds the same K nearest), which saves most of the work on large objects
-        # without changing which neighbours the fit sees.
-        query = k.backproject(pixel[0], pixel[1], query_z)
-        points = self._object_points(valid, d, k, pixel, z_med, query)
-        if len(points) < 3:
-            return reject(RejectReason.LOW_VALID_DEPTH, f'{len(points)} points near the grasp')
-        nearest = k_nearest(points, query, k=g.knn_k)  # nearest first
+        query = crop_intrinsics.backproject(pixel[0], pixel[1], query_z)
+        nearest = surface_points(obj, pixel, query, k=g.knn_k, voxel_size_m=g.voxel_size_m,
+                                 cup_radius_m=cfg.suction.cup_radius_m)
+        if len(nearest) < 3:
+            return replace(cand, reason=RejectReason.LOW_VALID_DEPTH,
+                           detail=f'{len(nearest)} points near the grasp')
+        tolerance = max(0.002, g.surface_tolerance_sigmas * cfg.suction.depth_noise_at_1m_m
+                        * query_z ** 2)
         try:
-            # A first fit on the closest points finds the local surface; the K
-            # neighbours that lie on it (not over a crease onto another face) then
-            # give the final, less noisy fit.
-            plane = fit_plane(nearest[:g.knn_k_local], method=g.normal_method,
-                              n_subsets=g.theil_sen_subsets, rng=rng)
-            tol = max(0.002, g.surface_tolerance_sigmas * cfg.suction.depth_noise_at_1m_m
-                      * query_z ** 2)
-            on_surface = nearest[np.abs(plane.signed_distance(nearest)) <= tol]
-            if len(on_surface) > g.knn_k_local:
-                plane = fit_plane(on_surface, method=g.normal_method,
-                                  n_subsets=g.theil_sen_subsets, rng=rng)
+            plane = fit_normal(nearest, plane_fit=self.steps.plane_fit, config=g,
+                               tolerance_m=tolerance, rng=rng)
         except ValueError as exc:
-            return reject(RejectReason.DEGENERATE_FIT, str(exc))
-        position = plane.intersect_ray(k.backproject(pixel[0], pixel[1], 1.0))
-        if position is None or np.linalg.norm(position - query) > 0.05:
-            position = query
-        cand.position_camera = position
-        cand.normal_camera = plane.normal
+            return replace(cand, reason=RejectReason.DEGENERATE_FIT, detail=str(exc))
+
+        axis_2d = attempt.axis_2d
         if axis_2d is None:  # only now: most objects are rejected before
-            major = mask_major_axis(m)
+            major = mask_major_axis(obj.crop_mask)
             axis_2d = major[0] if major is not None else None
-        axis_3d = None
-        if axis_2d is not None:
-            axis_3d = image_axis_on_plane(pixel, axis_2d, plane, k)
-        cand.pose_camera = grasp_pose(position, plane.normal, axis_3d)
-        cand.pose_base = cam_to_base @ cand.pose_camera
-        p_base = cand.pose_base.translation
-        cand.score = self._score(p_base, valid, d, k, cam_to_base)
+        pose_camera = pose_on_plane(plane, pixel, crop_intrinsics, near=query, axis_2d=axis_2d)
+        pose_base = frame.camera_to_base @ pose_camera
+        height = self.steps.rank_height(obj, pose_base.translation,
+                                        camera_to_base=frame.camera_to_base, config=cfg.ranking)
+        cand = replace(cand, position_camera=pose_camera.translation, normal_camera=plane.normal,
+                       pose_camera=pose_camera, pose_base=pose_base, rank_height_m=height)
+        failed = first_failed_filter(plane, pose_camera, pose_base, frame.depth,
+                                     frame.intrinsics, cfg)
+        if failed:
+            return replace(cand, reason=failed[0], detail=failed[1])
+        if not cfg.ranking.demote_occluded:  # only ranking needs it
+            return cand
+        return replace(cand, occluded=self._occluded(obj, height, frame))
 
-        # The other filters, cheapest first; each rejection says what it measured.
-        detail = check_workspace(p_base, cfg.workspace)
-        if detail:
-            return reject(RejectReason.OUTSIDE_WORKSPACE, detail)
-        detail = check_tilt(cand.pose_base.rotation[:, 2], max_tilt_deg=cfg.suction.max_tilt_deg)
-        if detail:
-            return reject(RejectReason.TILT, detail)
-        detail = check_bin(p_base, cfg.bin)
-        if detail:
-            return reject(RejectReason.ON_BIN, detail)
-        detail = check_seal(depth, intrinsics, plane, position, cfg.suction)
-        if detail:
-            return reject(RejectReason.SEAL, detail)
-        if cfg.ranking.demote_occluded:  # only ranking needs it
-            def may_occlude(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-                return can_occlude(u, v, depth, intrinsics, cam_to_base, cfg.bin,
-                                   top_z=cand.score,
-                                   below_top_m=cfg.ranking.occluder_below_top_m)
-
-            cand.occluded = is_occluded(crop.mask, depth, crop.box,
-                                        step_m=cfg.ranking.occluder_step_m,
-                                        min_fraction=cfg.ranking.occluder_fraction,
-                                        min_side_fraction=cfg.ranking.occluder_side_fraction,
-                                        may_occlude=may_occlude)
-        return cand
-
-    def _score(self, p_base: np.ndarray, valid: np.ndarray, depth: np.ndarray,
-               intrinsics: CameraIntrinsics, cam_to_base: RigidTransform) -> float:
-        """Rank height (m, base frame): the grasp point's, or the object's top (robust)."""
-        if self.config.ranking.height == 'grasp_point':
-            return float(p_base[2])
-        vv, uu = np.nonzero(valid)
-        if len(uu) > 4000:  # a regular subsample gives the same percentile
-            keep = slice(None, None, len(uu) // 4000 + 1)
-            vv, uu = vv[keep], uu[keep]
-        z = cam_to_base.apply(intrinsics.backproject(uu, vv, depth[vv, uu]))[:, 2]
-        return float(np.percentile(z, 95))
-
-    def _object_points(self, valid: np.ndarray, depth: np.ndarray,
-                       intrinsics: CameraIntrinsics, pixel: np.ndarray,
-                       z: float, query: np.ndarray | None = None) -> np.ndarray:
-        """
-        Voxel-downsampled object points around ``pixel`` holding >= 2 K voxels.
-
-        With ``query`` (the grasp point, camera frame) a window of half that
-        size is tried first and returned when it provably holds the same K
-        voxels nearest to ``query``: usually, at a quarter of the pixels.
-        """
-        g = self.config.grasp
-        voxel = g.voxel_size_m
-        # Radius (m) of a disc holding K voxels, doubled for margin.
-        radius = (2.0 * max(voxel, 0.001) * np.sqrt(g.knn_k / np.pi)
-                  + self.config.suction.cup_radius_m)
-        h, w = valid.shape
-
-        def voxels(half: int) -> tuple[np.ndarray, int, int, int, int]:
-            u0, u1 = max(int(pixel[0]) - half, 0), min(int(pixel[0]) + half + 1, w)
-            v0, v1 = max(int(pixel[1]) - half, 0), min(int(pixel[1]) + half + 1, h)
-            pts, _ = backproject_depth(depth, intrinsics, valid, window=(u0, v0, u1, v1))
-            return voxel_downsample(pts, voxel_size=voxel), u0, v0, u1, v1
-
-        if query is not None:
-            pts, u0, v0, u1, v1 = voxels(int(np.ceil(0.5 * radius * intrinsics.fx / z)) + 1)
-            if len(pts) >= g.knn_k:
-                # Every point of a voxel lies within sqrt(3) voxel of its centroid, so
-                # if all pixels whose points lie within r = (K-th nearest centroid
-                # distance + sqrt(3) voxel) of the query are inside this window, the
-                # voxels that near are complete here and in any larger window: the
-                # same K nearest. A point p with |p - q| <= r projects within
-                # f r |(q_z, q_x)| / ((q_z - r) q_z) pixels of q's pixel (in u; v alike).
-                diff = pts - query
-                d2 = np.einsum('ij,ij->i', diff, diff)
-                r = np.sqrt(np.partition(d2, g.knn_k - 1)[g.knn_k - 1]) + np.sqrt(3) * voxel
-                qx, qy, qz = query.tolist()
-                if qz > r:
-                    reach = r / ((qz - r) * qz)
-                    du = intrinsics.fx * reach * np.hypot(qz, qx) + 1.0  # +1 px: rounding
-                    dv = intrinsics.fy * reach * np.hypot(qz, qy) + 1.0
-                    # A side clipped to the crop has nothing of the object beyond it.
-                    if ((u0 == 0 or u0 <= pixel[0] - du) and (u1 == w or pixel[0] + du < u1)
-                            and (v0 == 0 or v0 <= pixel[1] - dv)
-                            and (v1 == h or pixel[1] + dv < v1)):
-                        return pts
-        while True:
-            half = int(np.ceil(radius * intrinsics.fx / z)) + 1
-            pts, u0, v0, u1, v1 = voxels(half)
-            whole = u0 == 0 and v0 == 0 and u1 == w and v1 == h
-            if len(pts) >= 2 * g.knn_k or whole:
-                return pts
-            radius *= 2.0
+    def _occluded(self, obj: ObjectCrop, top_z: float, frame: _Frame) -> bool:
+        """Whether something seems to lie over the object, whose top is at ``top_z``."""
+        r = self.config.ranking
+        may_occlude = partial(can_occlude, depth=frame.depth, intrinsics=frame.intrinsics,
+                              camera_to_base=frame.camera_to_base, config=self.config.bin,
+                              top_z=top_z, below_top_m=r.occluder_below_top_m,
+                              wall_distance=r.occluder_wall_distance_m)
+        return is_occluded(obj.mask, frame.depth, obj.box, step_m=r.occluder_step_m,
+                           min_fraction=r.occluder_fraction,
+                           min_side_fraction=r.occluder_side_fraction,
+                           may_occlude=may_occlude)

@@ -112,7 +112,7 @@ class GraspCandidate:
         projected on the tangent plane.
     pose_base : RigidTransform
         The same pose in the base frame.
-    score : float
+    rank_height_m : float
         Ranking height in the base frame (m): the object's top, or the grasp
         point's height (``ranking.height``).
     reason : RejectReason or None
@@ -137,7 +137,7 @@ class GraspCandidate:
     normal_camera: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     pose_camera: RigidTransform | None = None
     pose_base: RigidTransform | None = None
-    score: float = float('-inf')
+    rank_height_m: float = float('-inf')
     reason: RejectReason | None = None
     detail: str = ''
     mask_area_px: int = 0
@@ -147,23 +147,6 @@ class GraspCandidate:
     @property
     def accepted(self) -> bool:
         return self.reason is None
-
-    def to_dict(self, *, target: str = 'base') -> dict:
-        """JSON-ready dict; ``target`` 'base' or 'camera' chooses the pose frame."""
-        out = {'instance': int(self.instance),
-               'pixel': [float(self.pixel[0]), float(self.pixel[1])],
-               'score': float(self.score) if np.isfinite(self.score) else None,
-               'attempt': int(self.attempt)}
-        if self.reason is not None:
-            out['reason'] = self.reason.value
-            out['detail'] = self.detail
-            return out
-        pose = self.pose_base if target == 'base' else self.pose_camera
-        out['position'] = [float(v) for v in pose.translation]
-        out['orientation'] = [float(v) for v in pose.quaternion]
-        out['position_camera'] = [float(v) for v in self.position_camera]
-        out['normal_camera'] = [float(v) for v in self.normal_camera]
-        return out
 
 
 @dataclass

@@ -1,16 +1,24 @@
 """Tests of grasp_perception.bag: rosbag2 RGB-D writing, reading and synchronisation."""
 from pathlib import Path
 
-from grasp_perception.bag import (
-    BagFrame, camera_info_msg, color_from_image, depth_from_image, image_to_numpy,
-    intrinsics_from_camera_info, make_header, numpy_to_image, read_rgbd_frames, typestore,
-    write_rgbd_bag)
+from grasp_perception.bag import BagFrame, CODEC, read_rgbd_frames, typestore, write_rgbd_bag
 from grasp_perception.camera import CameraIntrinsics
+from grasp_perception.codec import camera_info_to_intrinsics, image_pixels, image_to_depth
+from grasp_perception.codec import image_to_rgb
 import numpy as np
 import pytest
 
 INTR = CameraIntrinsics(fx=61.5, fy=61.5, cx=31.5, cy=23.5, width=64, height=48)
 SEC = 1_000_000_000
+FRAME_ID = 'camera_color_optical_frame'
+
+
+def camera_info_msg(intrinsics, stamp_ns=0):
+    return CODEC.intrinsics_to_camera_info(intrinsics, CODEC.header(stamp_ns, FRAME_ID))
+
+
+def numpy_to_image(pixels, encoding, stamp_ns=0):
+    return CODEC.image(pixels, encoding, CODEC.header(stamp_ns, FRAME_ID))
 
 
 def make_frames(n, *, rng=0, ground_truth=True):
@@ -101,7 +109,7 @@ def test_depth_is_16uc1_millimetres_with_zero_invalid(tmp_path):
                 for c, _, raw in reader.messages()}
     depth = msgs['/camera/aligned_depth_to_color/image_raw']
     assert depth.encoding == '16UC1'
-    mm = image_to_numpy(depth)
+    mm = image_pixels(depth)
     assert mm.dtype == np.uint16 and mm[3, 5] == 0
     assert mm[0, 0] == int(np.rint(frames[0].depth[0, 0] * 1000))
     info = msgs['/camera/color/camera_info']
@@ -131,7 +139,7 @@ def test_image_conversion_round_trip(encoding, channels, dtype):
     msg = numpy_to_image(array, encoding, stamp_ns=3 * SEC + 7)
     assert msg.step == 7 * channels * np.dtype(dtype).itemsize
     assert msg.header.stamp.sec == 3 and msg.header.stamp.nanosec == 7
-    np.testing.assert_array_equal(image_to_numpy(msg), array)
+    np.testing.assert_array_equal(image_pixels(msg), array)
 
 
 def padded_image(array, encoding, pad, *, bigendian=False):
@@ -151,18 +159,18 @@ def test_step_padding_and_big_endian_are_honoured():
     rng = np.random.default_rng(2)
     rgb = rng.integers(0, 256, (6, 5, 3), dtype=np.uint8)
     bgr = np.ascontiguousarray(rgb[:, :, ::-1])
-    np.testing.assert_array_equal(color_from_image(padded_image(bgr, 'bgr8', 3)), rgb)
+    np.testing.assert_array_equal(image_to_rgb(padded_image(bgr, 'bgr8', 3)), rgb)
     mono = rgb[:, :, 0].copy()
-    np.testing.assert_array_equal(color_from_image(padded_image(mono, 'mono8', 1)),
+    np.testing.assert_array_equal(image_to_rgb(padded_image(mono, 'mono8', 1)),
                                   np.repeat(mono[:, :, None], 3, axis=2))
     mm = rng.integers(1, 3000, (6, 5)).astype(np.uint16)
     mm[2, 2] = 0
-    depth = depth_from_image(padded_image(mm, '16UC1', 6, bigendian=True))
+    depth = image_to_depth(padded_image(mm, '16UC1', 6, bigendian=True))
     np.testing.assert_allclose(depth[mm > 0], mm[mm > 0] * 1e-3, rtol=1e-6)
     assert np.isnan(depth[2, 2])
     metres = rng.uniform(0.3, 2.0, (6, 5)).astype(np.float32)
     metres[0, 0] = 0.0
-    got = depth_from_image(padded_image(metres, '32FC1', 8, bigendian=True))
+    got = image_to_depth(padded_image(metres, '32FC1', 8, bigendian=True))
     np.testing.assert_array_equal(got[1:], metres[1:])
     assert np.isnan(got[0, 0])
 
@@ -171,25 +179,25 @@ def test_bad_images_raise_value_errors():
     msg = numpy_to_image(np.zeros((4, 4), np.uint8), 'mono8')
     msg.encoding = 'yuv422'
     with pytest.raises(ValueError, match='yuv422'):
-        image_to_numpy(msg)
+        image_pixels(msg)
     short = numpy_to_image(np.zeros((4, 4, 3), np.uint8), 'rgb8')
     short.step = 5
     with pytest.raises(ValueError, match='step 5'):
-        image_to_numpy(short)
+        image_pixels(short)
     truncated = numpy_to_image(np.zeros((4, 4), np.uint16), '16UC1')
     truncated.data = truncated.data[:10]
     with pytest.raises(ValueError, match='10 bytes'):
-        image_to_numpy(truncated)
+        image_pixels(truncated)
     with pytest.raises(ValueError, match='32FC1'):
-        color_from_image(numpy_to_image(np.zeros((2, 2), np.float32), '32FC1'))
+        image_to_rgb(numpy_to_image(np.zeros((2, 2), np.float32), '32FC1'))
     with pytest.raises(ValueError, match='rgb8'):
-        depth_from_image(numpy_to_image(np.zeros((2, 2, 3), np.uint8), 'rgb8'))
+        image_to_depth(numpy_to_image(np.zeros((2, 2, 3), np.uint8), 'rgb8'))
     with pytest.raises(ValueError, match='dtype'):
         numpy_to_image(np.zeros((2, 2), np.float64), '32FC1')
     info = camera_info_msg(INTR)
     info.k = np.zeros(9)
-    with pytest.raises(ValueError, match='focal'):
-        intrinsics_from_camera_info(info)
+    with pytest.raises(ValueError, match='K is invalid'):
+        camera_info_to_intrinsics(info)
 
 
 def test_approximate_sync_bgr8_and_latest_camera_info(tmp_path):
@@ -202,7 +210,7 @@ def test_approximate_sync_bgr8_and_latest_camera_info(tmp_path):
         offset = 60 * ms if i == 2 else 7 * ms
         depth = np.full(INTR.shape, 0.5 + 0.1 * i, np.float32)
         bgr = typestore().types['sensor_msgs/msg/Image'](
-            header=make_header(stamp, 'cam'), height=INTR.height, width=INTR.width,
+            header=CODEC.header(stamp, 'cam'), height=INTR.height, width=INTR.width,
             encoding='bgr8', is_bigendian=0, step=INTR.width * 3,
             data=np.ascontiguousarray(rgb[:, :, ::-1]).reshape(-1))
         intr = INTR if i < 3 else CameraIntrinsics(fx=70.0, fy=70.0, cx=31.5, cy=23.5,
@@ -295,3 +303,23 @@ def test_write_rejects_bad_input(tmp_path):
         write_rgbd_bag(tmp_path / 'wrong', [wrong])
     with pytest.raises(ValueError, match='storage'):
         write_rgbd_bag(tmp_path / 'x', frames, storage='rosbag1')
+
+
+def test_pairs_as_the_node_pairs_in_bag_order(tmp_path):
+    """The first depth within the slop pairs at once, as on the node: none waits for a closer."""
+    ms = SEC // 1000
+    t = 10 * SEC
+
+    def depth(stamp, metres):
+        return ('/cam/depth', 'sensor_msgs/msg/Image', stamp,
+                numpy_to_image(np.full(INTR.shape, metres, np.float32), '32FC1', stamp))
+
+    messages = (rgbd_messages(t, depth=None)[:1] + [depth(t - 15 * ms, 0.5)]
+                + rgbd_messages(t, depth=None, info=None) + [depth(t + 2 * ms, 0.6)]
+                # A colour image whose depth is 30 ms off (the slop is 20 ms): unpaired.
+                + rgbd_messages(t + SEC, depth=None, info=None) + [depth(t + SEC + 30 * ms, 0.7)])
+    path = write_raw_bag(tmp_path / 'bag', messages)
+    skipped = []
+    (frame,) = read_rgbd_frames(path, on_invalid=lambda *args: skipped.append(args[:2]))
+    assert frame.stamp_ns == t and frame.depth[0, 0] == np.float32(0.5)
+    assert skipped == [(t + SEC, 'no depth image')]

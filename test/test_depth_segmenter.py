@@ -5,7 +5,9 @@ import dataclasses
 
 from grasp_perception.camera import CameraIntrinsics, RigidTransform
 from grasp_perception.config import BinConfig, DepthSegmenterConfig
+from grasp_perception.evaluation import metrics
 from grasp_perception.segmentation._depth_geometry import cell_floor_plane, refine_floor_plane
+from grasp_perception.segmentation._depth_tuning import DepthSegmenterTuning
 from grasp_perception.segmentation.depth import DepthSegmenter
 from grasp_perception.types import CellGeometry
 import numpy as np
@@ -271,45 +273,6 @@ def test_wrong_shapes_raise(segmenter, rgb_shape, depth_shape, word):
         segmenter.segment(rgb, depth, K)
 
 
-def _ap50(masks_per_image, scores_per_image, gt_per_image) -> float:
-    """COCO segmentation AP at IoU 0.5 (pycocotools) of one class."""
-    import contextlib
-    import io
-
-    from pycocotools import mask as mask_util
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
-    def rle(m):
-        r = mask_util.encode(np.asfortranarray(m.astype(np.uint8)))
-        r['counts'] = r['counts'].decode()
-        return r
-
-    images, anns, dets = [], [], []
-    for i, (masks, scores, ids) in enumerate(zip(masks_per_image, scores_per_image,
-                                                 gt_per_image)):
-        images.append({'id': i, 'width': ids.shape[1], 'height': ids.shape[0]})
-        for g in np.unique(ids[ids > 0]):
-            r = rle(ids == g)
-            anns.append({'id': len(anns) + 1, 'image_id': i, 'category_id': 1,
-                         'segmentation': r, 'area': float(mask_util.area(r)),
-                         'bbox': list(mask_util.toBbox(r)), 'iscrowd': 0})
-        for m, sc in zip(masks, scores):
-            dets.append({'image_id': i, 'category_id': 1, 'segmentation': rle(m),
-                         'score': float(sc)})
-    if not dets:
-        return 0.0
-    gt = COCO()
-    gt.dataset = {'images': images, 'annotations': anns, 'categories': [{'id': 1}]}
-    with contextlib.redirect_stdout(io.StringIO()):
-        gt.createIndex()
-        ev = COCOeval(gt, gt.loadRes(dets), 'segm')
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-    return float(ev.stats[1])
-
-
 def _default_cell(*, dz: float = 0.0, tilt_deg: float = 0.0) -> CellGeometry:
     """
     Build the default cell (camera 0.8 m above the floor looking down), maybe miscalibrated.
@@ -341,13 +304,14 @@ def test_refine_floor_plane_corrects_miscalibration():
     pts = np.stack([xy[:, 0], xy[:, 1], z], axis=1)
     prior = cell_floor_plane(_default_cell(dz=0.005, tilt_deg=0.5).camera_to_base,
                              np.zeros(3))
-    plane = refine_floor_plane(prior, pts)
+    plane = refine_floor_plane(prior, pts, tuning=DepthSegmenterTuning())
     true_n = np.array([0.0, np.sin(t), -np.cos(t)])
     assert np.degrees(np.arccos(plane[:3] @ true_n)) < 0.3
     # Height of the true floor point under the camera: within 1 mm of zero.
     assert abs(np.array([0.0, 0.0, 0.8]) @ plane[:3] + plane[3]) < 0.001
     # Far from any data the prior is kept.
-    np.testing.assert_allclose(refine_floor_plane(prior, pts + [0, 0, 0.1]), prior)
+    np.testing.assert_allclose(
+        refine_floor_plane(prior, pts + [0, 0, 0.1], tuning=DepthSegmenterTuning()), prior)
 
 
 @pytest.mark.parametrize('cell', [_default_cell(), _default_cell(dz=0.004, tilt_deg=1.0)],
@@ -383,7 +347,7 @@ def easy_scenes():
 @pytest.mark.parametrize('use_cell', [False, True], ids=['estimated_bin', 'cell_prior'])
 def test_ap50_on_generated_easy_bins(segmenter, easy_scenes, use_cell):
     """AP50 against the visible ground-truth masks of a few seeded easy bins."""
-    masks, scores, gts = [], [], []
+    frames = []
     for scene in easy_scenes:
         cell = None
         if use_cell:
@@ -398,10 +362,8 @@ def test_ap50_on_generated_easy_bins(segmenter, easy_scenes, use_cell):
         if use_cell:
             for m in seg.masks:
                 assert (scene.instance_ids[m] == 0).mean() < 0.5
-        masks.append(seg.masks)
-        scores.append(seg.scores)
-        gts.append(scene.instance_ids)
-    assert _ap50(masks, scores, gts) > 0.55
+        frames.append((metrics.GroundTruth.from_scene(scene), seg))
+    assert metrics.segmentation_ap(frames, min_area_px=0)['AP50'] > 0.55
 
 
 def test_narrow_bar_is_kept(segmenter):

@@ -1,10 +1,14 @@
 """The evaluation metrics on hand-made scenes with known answers, and a small eval run."""
 import argparse
+import dataclasses
 import json
 
 from grasp_perception.camera import CameraIntrinsics
+from grasp_perception.config import PipelineConfig
 from grasp_perception.evaluation import metrics
 from grasp_perception.evaluation import run as eval_run
+from grasp_perception.pipeline import GraspPipeline
+from grasp_perception.sim.scene import generate_scene
 from grasp_perception.types import GraspCandidate, PipelineResult, Segmentation
 import numpy as np
 import pytest
@@ -56,7 +60,7 @@ def result_of(truth, picks):
         np.zeros((0, 200, 200), bool)
     seg = Segmentation.from_masks(masks)
     accepted = [GraspCandidate(instance=i, pixel=np.asarray(p, float),
-                               normal_camera=np.asarray(n, float), score=-i)
+                               normal_camera=np.asarray(n, float))
                 for i, (p, n, _) in enumerate(picks)]
     return PipelineResult(seg, accepted, [], {'total': 1.0})
 
@@ -253,14 +257,24 @@ def test_eval_command_end_to_end(tmp_path, capsys):
     # Ground-truth masks (all scores 1) against themselves.
     for k in ('AP', 'AP50', 'AP75'):
         assert report['segmentation'][k] == pytest.approx(1.0)
+    # With true masks only the geometry decides: on these scenes (all 1.0 today, normals
+    # about 3 deg off, p90 about 8) nearly every grasp must be valid and every first
+    # pick but one in height order.
     for r in [report, *report['baselines'].values()]:
-        assert set(r) >= {'grasp_validity', 'normal_error_deg', 'pick_order', 'success'}
-        assert 0.0 <= r['grasp_validity'] <= 1.0
-        assert 0.0 <= r['pick_order'] <= 1.0
+        assert r['grasp_validity'] >= 0.9
+        assert r['pick_order'] >= 0.8
         assert set(r['success']) == {'easy', 'medium'}
-        assert all(0.0 <= v <= 1.0 for v in r['success'].values())
+        assert all(v >= 2 / 3 for v in r['success'].values())
         ne = r['normal_error_deg']
-        assert 0.0 <= ne['median'] <= ne['p90'] <= 180.0
+        assert ne['n'] >= 30
+        assert 0.0 < ne['median'] <= ne['p90'] < 15.0
+        assert ne['median'] < 6.0
+    # The plain least-squares normals (3.6 deg median, 9.1 p90) are no better than the
+    # pipeline's robust fits (3.2, 7.6).
+    ours = report['normal_error_deg']
+    lstsq = report['baselines']['lstsq_normal']['normal_error_deg']
+    assert lstsq['median'] > ours['median'] - 0.5
+    assert lstsq['p90'] > ours['p90'] - 1.0
     assert set(report['baselines']) == {'lstsq_normal', 'raw_centroid'}
     assert report['timing_ms']['per_frame_median'] > 0
     assert {'segmentation', 'grasps'} <= set(report['timing_ms']['stages'])
@@ -300,7 +314,7 @@ def test_scene_cache_never_unpickles_and_round_trips(tmp_path):
     generated = []
 
     def generate(**kwargs):
-        generated.append(eval_run.scene_generator()(**kwargs))
+        generated.append(generate_scene(**kwargs))
         return generated[-1]
 
     scene = eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
@@ -326,3 +340,25 @@ def test_scene_cache_never_unpickles_and_round_trips(tmp_path):
     path.write_bytes(path.read_bytes()[:1000])
     eval_run.cached_scene(tmp_path, 7, 'easy', 0, True, generate)
     assert len(generated) == 3
+
+
+def test_pick_order_falls_when_the_ranking_is_inverted():
+    """On generated scenes the pipeline's first pick is in height order, its last is not."""
+    ranked, inverted = [], []
+    for i in range(3):
+        scene = generate_scene(rng=eval_run.scene_rng(5, 'medium', i), difficulty='medium')
+        cfg = PipelineConfig().replace(scene.config_overrides())
+        truth = metrics.GroundTruth.from_scene(scene)
+        result = GraspPipeline(cfg).process(
+            scene.rgb, scene.depth, scene.intrinsics, camera_to_base=scene.camera_to_base,
+            segmentation=eval_run.gt_segmentation(truth))
+        assert len(result.accepted) >= 3
+        cup = cfg.suction.cup_radius_m
+        ranked.append(metrics.score_frame(result, truth, cup_radius_m=cup))
+        worst_first = dataclasses.replace(result, accepted=result.accepted[::-1])
+        inverted.append(metrics.score_frame(worst_first, truth, cup_radius_m=cup))
+    good, bad = metrics.summarize(ranked), metrics.summarize(inverted)
+    # 1.0 against 0.0 today.
+    assert good['pick_order'] >= 0.8 and bad['pick_order'] <= good['pick_order'] - 0.5
+    # Validity scores every accepted candidate, whatever the order.
+    assert bad['grasp_validity'] == good['grasp_validity'] >= 0.9

@@ -12,12 +12,13 @@ from grasp_perception.grasping.order_statistics import median, percentile, row_m
 from grasp_perception.grasping.orientation import find_hole_pair, mask_major_axis
 from grasp_perception.grasping.pose import grasp_rotation, image_axis_on_plane
 from grasp_perception.grasping.surface_normal import (
-    fit_plane, k_nearest, lstsq_plane, PlaneFit, theil_sen_plane, voxel_downsample)
+    k_nearest, lstsq_plane, PlaneFit, theil_sen_plane, voxel_downsample)
 import numpy as np
 import pytest
 from skimage.morphology import remove_small_holes, skeletonize
 
 K = CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+WALL_DISTANCE = RankingConfig().occluder_wall_distance_m
 
 
 def tilted_plane(tilt_deg, *, n=200, outliers=0.2, noise=0.0005, rng=0):
@@ -68,19 +69,19 @@ def test_theil_sen_is_reproducible_and_matches_small_inputs():
     assert angle_deg(a.normal, normal) < 2.0
 
 
+@pytest.mark.parametrize('fit', [theil_sen_plane, lstsq_plane])
 @pytest.mark.parametrize('bad', [np.zeros((2, 3)), np.zeros((10, 2)),
                                  np.full((5, 3), np.nan)])
-def test_plane_fit_rejects_bad_points(bad):
+def test_plane_fit_rejects_bad_points(fit, bad):
     with pytest.raises(ValueError):
-        fit_plane(bad)
+        fit(bad)
 
 
-def test_plane_fit_rejects_collinear_points_and_unknown_method():
+@pytest.mark.parametrize('fit', [theil_sen_plane, lstsq_plane])
+def test_plane_fit_rejects_collinear_points(fit):
     line = np.outer(np.linspace(0, 1, 10), [1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match='collinear'):
-        theil_sen_plane(line)
-    with pytest.raises(ValueError, match='method'):
-        fit_plane(np.eye(3), method='ransac')
+        fit(line)
 
 
 def test_voxel_downsample_averages_each_voxel():
@@ -512,7 +513,7 @@ def test_bin_walls_are_not_occluders():
     def may_occlude(u, v, bin_config=bin_cfg):
         # Only the walls: no surface here is more than 1 m below the box top.
         return can_occlude(u, v, depth, K, DOWN_FROM_80CM, bin_config, top_z=0.05,
-                           below_top_m=1.0)
+                           below_top_m=1.0, wall_distance=WALL_DISTANCE)
 
     pv, pu = np.nonzero(np.isfinite(depth))
     free = ~may_occlude(pu, pv)
@@ -542,7 +543,7 @@ def test_occluders_lower_than_the_object_top_do_not_count(top_z):
     def may_occlude(u, v):
         calls.append(len(u))
         return can_occlude(u, v, depth, k, DOWN_FROM_80CM, BinConfig(enabled=False),
-                           top_z=top_z, below_top_m=below)
+                           top_z=top_z, below_top_m=below, wall_distance=WALL_DISTANCE)
 
     floor = np.nonzero(depth == np.float32(0.80))
     assert not may_occlude(floor[1], floor[0]).any()

@@ -48,11 +48,11 @@ def test_depth_rendering_near_is_bright_invalid_is_zero():
     depth[2:5, 2:5] = 0.5
     depth[0, 0] = np.nan
     depth[9, 9] = 0.0
-    img = mr.depth_to_image(depth)
+    img = mr.depth_intensity(depth)
     assert img.dtype == np.float32 and img.shape == (10, 10)
     assert img[0, 0] == 0.0 and img[9, 9] == 0.0
     assert img[3, 3] == pytest.approx(1.0) and img[7, 7] == pytest.approx(0.05)
-    assert np.all(mr.depth_to_image(np.full((4, 4), np.nan)) == 0)
+    assert np.all(mr.depth_intensity(np.full((4, 4), np.nan)) == 0)
 
 
 @pytest.mark.parametrize('input, channels', [('rgb', 3), ('depth', 3), ('rgbd', 4)])

@@ -14,10 +14,8 @@ import sys
 import time
 
 from grasp_perception import cli, offline
-from grasp_perception.bag import BagCorruptError, BagFrame, camera_info_msg, IMAGE_TYPE
-from grasp_perception.bag import INFO_TYPE, numpy_to_image, read_rgbd_frames, typestore
-from grasp_perception.bag import write_rgbd_bag
-from grasp_perception.camera import depth_to_millimetres
+from grasp_perception.bag import BagCorruptError, BagFrame, CODEC, IMAGE_TYPE, INFO_TYPE
+from grasp_perception.bag import read_rgbd_frames, typestore, write_rgbd_bag
 from grasp_perception.config import PipelineConfig
 from grasp_perception.ros.testing import private_domain_id, Proc, replay_command, ros_env
 from grasp_perception.sim.scene import generate_scene
@@ -39,11 +37,11 @@ def scene():
 
 def frame_messages(scene, stamp, *, color=None, depth=None, info=None):
     """``(topic, msgtype, stamp, message or raw bytes)`` of one frame; None = good."""
-    k = scene.intrinsics
+    header = CODEC.header(stamp, 'camera_color_optical_frame')
     good = {
-        INFO: camera_info_msg(k, stamp_ns=stamp),
-        COLOR: numpy_to_image(scene.rgb, 'rgb8', stamp_ns=stamp),
-        DEPTH: numpy_to_image(depth_to_millimetres(scene.depth), '16UC1', stamp_ns=stamp)}
+        INFO: CODEC.intrinsics_to_camera_info(scene.intrinsics, header),
+        COLOR: CODEC.rgb_to_image(scene.rgb, header),
+        DEPTH: CODEC.depth_to_image(scene.depth, header)}
     for topic, change in ((INFO, info), (COLOR, color), (DEPTH, depth)):
         if change is not None:
             good[topic] = change(good[topic])
@@ -80,7 +78,7 @@ def grasp_stamps(bag):
 
 
 def test_bad_frames_are_skipped_and_reported(tmp_path, scene, capsys):
-    zeros = numpy_to_image(np.zeros(scene.depth.shape, np.uint16), '16UC1', stamp_ns=5 * SEC)
+    zeros = CODEC.image(np.zeros(scene.depth.shape, np.uint16), '16UC1', CODEC.header(5 * SEC, ''))
     bad = {  # stamp (s) -> (reason, changes); the frames between are good
         1: ('bad depth image', {'depth': edit(data=lambda m: m.data[:1000])}),
         3: ('bad colour image', {'color': edit(encoding='yuv422')}),

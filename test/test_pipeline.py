@@ -46,7 +46,7 @@ def test_box_top_grasp_is_centred_vertical_and_ranked_by_height():
     best = result.best
     np.testing.assert_allclose(best.pose_base.translation, [0.07, 0.0, 0.12], atol=0.004)
     np.testing.assert_allclose(best.pose_base.rotation[:, 2], [0, 0, -1], atol=1e-3)
-    assert best.score == pytest.approx(0.12, abs=1e-3)
+    assert best.rank_height_m == pytest.approx(0.12, abs=1e-3)
     assert best.pose_base.rotation[:, 0] @ [1, 0, 0] > 0.99  # +X along the box's length
     assert set(result.timing_ms) >= {'segmentation', 'grasps', 'total'}
 
@@ -189,5 +189,5 @@ def test_rank_by_object_top_or_grasp_point():
     top = GraspPipeline(PipelineConfig()).process(rgb, depth, K, segmentation=seg).best
     point = GraspPipeline(PipelineConfig().replace({'ranking.height': 'grasp_point'})
                           ).process(rgb, depth, K, segmentation=seg).best
-    assert point.score == pytest.approx(point.pose_base.translation[2])
-    assert top.score > point.score + 0.02
+    assert point.rank_height_m == pytest.approx(point.pose_base.translation[2])
+    assert top.rank_height_m > point.rank_height_m + 0.02

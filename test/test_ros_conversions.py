@@ -1,7 +1,12 @@
-"""Message <-> numpy conversions of the node: encodings, step, endianness, poses, markers."""
+"""
+The codec on rclpy messages: encodings, step, endianness, poses, markers; rclpy == rosbags.
+
+The same codec builds rosbags messages for ``process``: both serialise to the same bytes.
+"""
 import struct
 
 from geometry_msgs.msg import PoseArray, PoseStamped
+from grasp_perception import bag, codec
 from grasp_perception.camera import CameraIntrinsics, RigidTransform
 from grasp_perception.ros import conversions as conv
 from grasp_perception.types import GraspCandidate, PipelineResult, RejectReason, Segmentation
@@ -93,13 +98,13 @@ def test_image_builders_round_trip_through_cdr():
     header.stamp.sec, header.stamp.nanosec = 12, 345
     for encoding, tol in (('16UC1', 5e-4), ('32FC1', 0.0)):
         raw = serialize_message(conv.depth_to_image(depth, header, encoding=encoding))
-        assert conv.header_stamp_ns(raw) == 12_000_000_345
+        assert codec.header_stamp_ns(raw) == 12_000_000_345
         back = conv.image_to_depth(deserialize_message(raw, Image))
         np.testing.assert_allclose(back, depth, atol=tol)
         assert np.isnan(back[1, 2])
     bgr = conv.rgb_to_image(RGB, header, encoding='bgr8')
     assert np.array_equal(conv.image_to_rgb(bgr), RGB)
-    restamped = conv.with_header_stamp(serialize_message(bgr), 7_000_000_001)
+    restamped = codec.with_header_stamp(serialize_message(bgr), 7_000_000_001)
     msg = deserialize_message(restamped, Image)
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (7, 1)
     assert np.array_equal(conv.image_to_rgb(msg), RGB)
@@ -108,12 +113,12 @@ def test_image_builders_round_trip_through_cdr():
 def test_camera_info():
     k = CameraIntrinsics(615.0, 612.0, 320.5, 241.0, 640, 480)
     info = conv.intrinsics_to_camera_info(k)
-    assert conv.camera_info_to_intrinsics(info) == k
+    assert codec.camera_info_to_intrinsics(info) == k
     with pytest.raises(ValueError, match='K is invalid'):
-        conv.camera_info_to_intrinsics(CameraInfo(width=640, height=480))
+        codec.camera_info_to_intrinsics(CameraInfo(width=640, height=480))
     info.width = 0
     with pytest.raises(ValueError, match='size is 0x480'):
-        conv.camera_info_to_intrinsics(info)
+        codec.camera_info_to_intrinsics(info)
 
 
 def _candidate(instance, xyz, quat):
@@ -121,7 +126,7 @@ def _candidate(instance, xyz, quat):
     cam = RigidTransform.from_xyz_quat([0.01, 0.02, 0.7], [1.0, 0.0, 0.0, 0.0])
     return GraspCandidate(instance=instance, pixel=np.array([30.0, 20.0]),
                           position_camera=cam.translation, normal_camera=np.array([0, 0, -1.0]),
-                          pose_camera=cam, pose_base=pose, score=float(xyz[2]))
+                          pose_camera=cam, pose_base=pose, rank_height_m=float(xyz[2]))
 
 
 def test_poses_and_markers():
@@ -171,9 +176,9 @@ def test_a_stamp_with_nanoseconds_past_a_second_is_refused():
     raw = bytearray(serialize_message(Header()))
     struct.pack_into('<iI', raw, 4, 5, 0xFFFFFFFF)
     with pytest.raises(ValueError, match='nanosec=4294967295 is not below 1e9'):
-        conv.header_stamp_ns(bytes(raw))
+        codec.header_stamp_ns(bytes(raw))
     struct.pack_into('<iI', raw, 4, 5, 999_999_999)
-    assert conv.header_stamp_ns(bytes(raw)) == 5_999_999_999
+    assert codec.header_stamp_ns(bytes(raw)) == 5_999_999_999
 
 
 def test_encodings_in_errors_are_cut_short():
@@ -181,3 +186,32 @@ def test_encodings_in_errors_are_cut_short():
     with pytest.raises(ValueError) as err:
         conv.image_to_rgb(msg)
     assert len(str(err.value)) < 200 and '(5000 chars)' in str(err.value)
+
+
+def test_rclpy_and_rosbags_messages_are_the_same():
+    """One codec: the node's messages and those ``process`` writes are the same messages."""
+    store = bag.typestore()
+    cands = [_candidate(0, [0.1, -0.05, 0.12], [1.0, 0.0, 0.0, 0.0]),
+             _candidate(1, [0.0, 0.03, 0.08], [np.sin(0.2), 0.0, 0.0, np.cos(0.2)])]
+    depth = RNG.uniform(0.3, 1.2, (4, 6)).astype(np.float32)
+    k = CameraIntrinsics(615.0, 612.0, 320.5, 241.0, 640, 480)
+    built = []
+    for c in (conv.CODEC, bag.CODEC):
+        header = c.header(12_000_000_345, 'base_link')
+        built.append([
+            ('sensor_msgs/msg/Image', c.rgb_to_image(RGB, header, encoding='bgr8')),
+            ('sensor_msgs/msg/Image', c.depth_to_image(depth, header)),
+            ('sensor_msgs/msg/Image', c.depth_to_image(depth, header, encoding='32FC1')),
+            ('sensor_msgs/msg/CameraInfo', c.intrinsics_to_camera_info(k, header)),
+            ('geometry_msgs/msg/PoseStamped', c.pose_stamped(cands[1], header, target='base')),
+            ('geometry_msgs/msg/PoseArray', c.pose_array(cands, header, target='camera')),
+            ('visualization_msgs/msg/MarkerArray', c.markers(cands, header, target='base'))])
+    for (msgtype, ours), (_, theirs) in zip(*built):
+        # CDR padding bytes are undefined (and float32 fields rounded): compare what ROS
+        # reads back.
+        back = deserialize_message(bytes(store.serialize_cdr(theirs, msgtype)), type(ours))
+        assert back == deserialize_message(serialize_message(ours), type(ours)), msgtype
+        assert type(ours).__name__ == msgtype.rsplit('/', 1)[1]
+    # Decoding reads fields only: rosbags' numpy data and rclpy's array.array alike.
+    msg = bag.CODEC.rgb_to_image(RGB, encoding='bgr8')
+    assert isinstance(msg.data, np.ndarray) and np.array_equal(conv.image_to_rgb(msg), RGB)

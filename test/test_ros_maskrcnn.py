@@ -194,3 +194,41 @@ def test_corrupt_weights_stop_the_node(data):
     out = node.output()
     assert 'cannot start' in out and str(bad) in out and 'corrupt' in out, out
     assert 'Traceback' not in out
+
+
+def test_segmenter_and_weights_switch_together_in_one_atomic_request(data, client):
+    """[segmenter, weights, arch, ...] in one request is judged as a whole, not one by one."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
+
+    def param(name, value):
+        if isinstance(value, str):
+            v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+        elif isinstance(value, int):
+            v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+        else:
+            v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+        return Parameter(name=name, value=v)
+
+    node = Proc(node_command('--params-file', str(data['params']), namespace='/switch'),
+                domain_id=DOMAIN, log_path=data['dir'] / 'node_switch.log')
+    ns = '/switch/grasp_perception_node'
+    try:
+        params = [param(k, v) for k, v in maskrcnn_settings(data['weights']).items()]
+        atomic = client.node.create_client(SetParametersAtomically,
+                                           f'{ns}/set_parameters_atomically')
+        single = client.node.create_client(SetParameters, f'{ns}/set_parameters')
+        get = client.node.create_client(GetParameters, f'{ns}/get_parameters')
+        assert atomic.wait_for_service(timeout_sec=60) and single.wait_for_service(10)
+        # One at a time, the segmenter is judged against the old (empty) weights.
+        first = client.call(single, SetParameters.Request(parameters=params)).results[0]
+        assert not first.successful and 'set_parameters_atomically' in first.reason
+        result = client.call(atomic, SetParametersAtomically.Request(parameters=params),
+                             timeout=120).result
+        assert result.successful, result.reason
+        values = client.call(get, GetParameters.Request(
+            names=['segmentation.segmenter', 'segmentation.maskrcnn.weights'])).values
+        assert [v.string_value for v in values] == ['maskrcnn', str(data['weights'])]
+    finally:
+        node.stop()
+    assert 'Traceback' not in node.output()

@@ -14,8 +14,8 @@ import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped
-from grasp_perception.bag import BagFrame, write_rgbd_bag
+from geometry_msgs.msg import PoseArray, PoseStamped
+from grasp_perception.bag import BagFrame, CODEC, typestore, write_rgbd_bag
 from grasp_perception.camera import RigidTransform
 from grasp_perception.config import leaf_specs, params_yaml, PipelineConfig
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
@@ -82,10 +82,10 @@ def test_process_writes_json_lines_and_a_playable_bag(data, offline):
             set(line)
         assert line['frame_id'] == 'camera_color_optical_frame'
         assert line['target_frame'] == 'base_link' and line['grasps']
-        assert set(line['grasps'][0]) == {'position', 'orientation', 'position_camera',
-                                          'normal_camera', 'pixel', 'score'}
-        scores = [g['score'] for g in line['grasps']]
-        assert scores == sorted(scores, reverse=True)
+        assert set(line['grasps'][0]) == {'position', 'quaternion', 'rank_height_m',
+                                          'position_camera', 'normal_camera', 'pixel'}
+        heights = [g['rank_height_m'] for g in line['grasps']]
+        assert heights == sorted(heights, reverse=True)
         assert all({'pixel', 'reason'} <= set(r) for r in line['rejected'])
         assert line['truth']['unoccluded'] and line['truth']['highest']
     with AnyReader([data['dir'] / 'processed' / 'bag']) as reader:
@@ -171,7 +171,7 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
                                 camera_to_base)
             best = offline[stamp_ns(msg)]['grasps'][0]
             np.testing.assert_allclose(position, best['position'], atol=1e-9)
-            np.testing.assert_allclose(quat, best['orientation'], atol=1e-9)
+            np.testing.assert_allclose(quat, best['quaternion'], atol=1e-9)
         # Subscribed, so the overlay and the markers were built, with the input stamps.
         debug = client.messages('/camera/grasp_perception_node/debug_image')
         assert debug and all(stamp_ns(m) in data['frames'] for m in debug)
@@ -195,9 +195,10 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
         assert last in data['frames'] and last >= max(stamps) and result['frame'] == 'base_link'
         ranked = offline[last]['grasps']
         assert len(result['grasps']) == len(ranked)
-        for got, want in zip(result['grasps'], ranked):
+        for got, want in zip(result['grasps'], ranked):  # one grasp JSON for both
+            assert got.keys() == want.keys()
             np.testing.assert_allclose(got['position'], want['position'], atol=1e-6)
-            np.testing.assert_allclose(got['quaternion'], want['orientation'], atol=1e-6)
+            np.testing.assert_allclose(got['quaternion'], want['quaternion'], atol=1e-6)
         time.sleep(2.5)  # two diagnostics periods
         assert node_diagnostics(client)['frames_processed'] == processed
         published = client.messages(topic)[-1]
@@ -359,3 +360,97 @@ def test_replay_loops_at_rate_with_new_stamps(data, client):
     assert [s for t, s in sent if t == depth] == stamps  # a frame keeps a common stamp
     wait_until(lambda: client.messages(color), timeout=10, what='restamped images')
     assert stamp_ns(client.messages(color)[0]) in stamps
+
+
+def test_node_and_process_pair_and_grasp_alike_on_jittered_stamps(data, offline, client):
+    """
+    Depth stamped a few ms off its colour image: the node and ``process`` pair alike.
+
+    One depth image is 30 ms off, beyond ``node.sync_slop_s`` (20 ms): neither pairs
+    it. Another is 15 ms early and followed by a decoy (another scene's depth) 2 ms
+    after the colour image: the first within the slop pairs at once, on the node as in
+    ``process`` (:class:`grasp_perception.sync.ApproximateTimeSync`, in bag order).
+    """
+    from rosbags.rosbag2 import Writer
+
+    ns = '/jitter'
+    topics = {name: f'{ns}/{topic}' for name, topic in (
+        ('color', 'color/image_raw'), ('depth', 'aligned_depth_to_color/image_raw'),
+        ('info', 'color/camera_info'))}
+    jitter_ms = (5, -5, -15, 30, -4)
+    decoy_ms = {2: 2}
+    scenes = [scene for _, scene in data['frames'].values()]
+    bag = data['dir'] / 'jitter_bag'
+    store = typestore()
+    with Writer(bag, version=Writer.VERSION_LATEST) as writer:
+        conns = {name: writer.add_connection(topic, 'sensor_msgs/msg/CameraInfo' if name ==
+                                             'info' else 'sensor_msgs/msg/Image',
+                                             typestore=store)
+                 for name, topic in topics.items()}
+        messages = []
+        for i, jitter in enumerate(jitter_ms):
+            scene = scenes[i % len(scenes)]
+            stamp = T0_NS + i * 1_000_000_000
+            depth_stamp = stamp + jitter * 1_000_000
+            header = CODEC.header(stamp, 'camera_color_optical_frame')
+            messages += [
+                (stamp, 'info', CODEC.intrinsics_to_camera_info(scene.intrinsics, header)),
+                (stamp, 'color', CODEC.rgb_to_image(scene.rgb, header)),
+                (depth_stamp, 'depth', CODEC.depth_to_image(scene.depth, CODEC.header(
+                    depth_stamp, 'camera_color_optical_frame')))]
+            if i in decoy_ms:
+                decoy_stamp = stamp + decoy_ms[i] * 1_000_000
+                messages.append((decoy_stamp, 'depth', CODEC.depth_to_image(
+                    scenes[(i + 1) % len(scenes)].depth, CODEC.header(
+                        decoy_stamp, 'camera_color_optical_frame'))))
+        for stamp, name, msg in sorted(messages, key=lambda m: m[0]):
+            writer.write(conns[name], stamp, store.serialize_cdr(msg, msg.__msgtype__))
+    unpaired = T0_NS + jitter_ms.index(30) * 1_000_000_000
+    paired = {T0_NS + i * 1_000_000_000 for i in range(len(jitter_ms))} - {unpaired}
+
+    out = data['dir'] / 'jitter_processed'
+    run = subprocess.run([sys.executable, '-m', 'grasp_perception.cli', 'process', str(bag),
+                          '-o', str(out), '--params-file', str(data['params']),
+                          '--no-progress'], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 3, run.stderr  # a frame was skipped
+    lines = [json.loads(line) for line in (out / 'grasps.jsonl').read_text().splitlines()]
+    jittered = {line['stamp_ns']: line for line in lines if 'grasps' in line}
+    assert set(jittered) == paired and all(jittered[s]['grasps'] for s in paired)
+    assert [(line['stamp_ns'], line['reason']) for line in lines if 'error' in line] == [
+        (unpaired, 'no depth image')]
+    for stamp in paired & set(data['frames']):  # the same scenes as the unjittered bag
+        np.testing.assert_allclose([g['position'] for g in offline[stamp]['grasps']],
+                                   [g['position'] for g in jittered[stamp]['grasps']],
+                                   atol=1e-9)
+
+    poses_topic = f'{ns}/grasp_perception_node/grasp_poses'
+    client.subscribe(poses_topic, PoseArray)
+    client.subscribe('/diagnostics', DiagnosticArray)
+    client.clear('/diagnostics')  # the nodes of the other tests are gone
+    node = Proc(node_command('--params-file', str(data['params']), namespace=ns),
+                domain_id=DOMAIN, log_path=data['dir'] / 'node_jitter.log')
+    try:
+        wait_until(lambda: node_diagnostics(client), timeout=30, what='the node', procs=[node])
+        player = Proc(replay_command(bag, '--wait-subscribers', '1'), domain_id=DOMAIN,
+                      log_path=data['dir'] / 'replay_jitter.log')
+        try:
+            assert player.wait(timeout=90) == 0, player.output()
+        finally:
+            player.stop()
+        diag = wait_frames_handled(client, len(paired), timeout=60, procs=[node])
+        assert diag['bad_frames'] == '0', diag['last_error']
+        assert int(diag['frames_received']) <= len(paired)
+        assert int(diag['sync_unpaired']) >= 3  # 30 ms apart (colour, depth), the decoy
+        arrays = client.messages(poses_topic)
+        assert len(arrays) == int(diag['frames_processed']) >= len(paired) - 1
+        for msg in arrays:
+            want = jittered[stamp_ns(msg)]['grasps']  # a stamp process paired too
+            assert msg.header.frame_id == 'base_link' and len(msg.poses) == len(want)
+            for pose, grasp in zip(msg.poses, want):
+                p, q = pose.position, pose.orientation
+                np.testing.assert_allclose([p.x, p.y, p.z], grasp['position'], atol=1e-6)
+                np.testing.assert_allclose([q.x, q.y, q.z, q.w], grasp['quaternion'],
+                                           atol=1e-6)
+    finally:
+        node.stop()
+    assert 'Traceback' not in node.output()

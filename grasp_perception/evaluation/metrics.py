@@ -138,7 +138,8 @@ class CandidateScore:
     (0 = bin, background or outside the image); ``clearance_m``: metric distance of
     the grasp pixel to the object's visible boundary; ``normal_error_deg``: NaN when
     no true normal exists at the pixel; ``flat_residual_m``: largest distance of the
-    true surface under the cup to its best plane (inf when it cannot be measured).
+    true surface under the cup to its best plane (inf when it cannot be measured);
+    ``rank_height_m``: the candidate's ranking height (base frame).
     """
 
     matched_id: int
@@ -147,7 +148,7 @@ class CandidateScore:
     valid: bool
     normal_error_deg: float
     flat_residual_m: float
-    score: float = float('nan')
+    rank_height_m: float = float('nan')
 
     @property
     def failure(self) -> str:
@@ -342,7 +343,7 @@ def score_frame(result: PipelineResult, truth: GroundTruth, *, cup_radius_m: flo
     for cand in result.accepted:
         s = score_candidate(cand.pixel, cand.normal_camera, masks[cand.instance], truth,
                             cup_radius_m=cup_radius_m)
-        s.score = float(cand.score)
+        s.rank_height_m = float(cand.rank_height_m)
         scores.append(s)
     rejected: dict[str, int] = {}
     for cand in result.rejected:
@@ -434,7 +435,7 @@ def coco_records(truth: GroundTruth, segmentation: Segmentation, image_id: int
         raise ValueError(f'frame {image_id}: masks have shape '
                          f'{segmentation.masks.shape[1:]}, ground truth {(h, w)}')
     image = {'id': int(image_id), 'height': h, 'width': w}
-    annotations, detections = [], []
+    annotations = []
     _, masks = truth.visible_masks()
     for mask in masks:
         ys, xs = np.nonzero(mask)
@@ -443,17 +444,24 @@ def coco_records(truth: GroundTruth, segmentation: Segmentation, image_id: int
             'area': float(mask.sum()), 'iscrowd': 0,
             'bbox': [float(xs.min()), float(ys.min()), float(np.ptp(xs) + 1),
                      float(np.ptp(ys) + 1)]})
-    for mask, score in zip(segmentation.masks, segmentation.scores):
-        if mask.any():
-            detections.append({'image_id': int(image_id), 'category_id': 1,
-                               'segmentation': _rle(mask), 'score': float(score)})
+    found = segmentation.masks.any(axis=(1, 2))
+    detections = detection_records(segmentation.masks[found], segmentation.scores[found],
+                                   image_id)
     return image, annotations, detections
+
+
+def detection_records(masks: np.ndarray, scores: np.ndarray, image_id: int) -> list[dict]:
+    """COCO detection records (RLE masks, category 1) of one image, for :func:`coco_ap`."""
+    return [{'image_id': int(image_id), 'category_id': 1, 'segmentation': _rle(mask),
+             'score': float(score)} for mask, score in zip(masks, scores)]
 
 
 def coco_ap(images: list[dict], annotations: list[dict], detections: list[dict], *,
             min_area_px: int = AP_MIN_AREA_PX) -> dict:
     """
     COCO mask AP (one class) of the records of :func:`coco_records`.
+
+    A COCO file's images and annotations, with :func:`detection_records`, work too.
 
     Ground-truth objects with fewer than ``min_area_px`` visible pixels, and
     unmatched detections that small, are ignored (COCO's area-range rule); 0

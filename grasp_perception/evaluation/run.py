@@ -5,8 +5,9 @@ N scenes of each set ("easy", "medium") are generated from seeds derived from
 ``--seed``, the set and the scene index, so a run is reproducible and a set's
 scenes do not depend on which other sets run. Each scene goes through the
 pipeline once (timed), then through the two baselines with the same masks, so
-only the geometry differs: a least-squares plane normal instead of Theil-Sen,
-and the raw mask centroid instead of its skeleton projection.
+only the geometry differs: one plain least-squares plane of the K nearest points
+instead of the Theil-Sen fits (local, then on the local surface), and the raw
+mask centroid instead of its skeleton projection.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ from ..types import PipelineResult, Segmentation
 SETS = ('easy', 'medium')
 # Fixed per name: the scenes of one set do not change when --sets changes.
 SET_INDEX = {'easy': 0, 'medium': 1}
-BASELINES = {'lstsq_normal': {'grasp.normal_method': 'lstsq'},
+BASELINES = {'lstsq_normal': {'grasp.normal_method': 'lstsq', 'grasp.refine_on_surface': False},
              'raw_centroid': {'grasp.grasp_point': 'centroid'}}
 SEGMENTERS = ('depth', 'maskrcnn', 'gt')
 
@@ -85,15 +86,6 @@ class _Collector:
         out['timing_ms'] = _timing(self.timing)
         return out
 
-    def extend(self, other: '_Collector') -> None:
-        self.frames += other.frames
-        for b in BASELINES:
-            self.baselines[b] += other.baselines[b]
-        self.images += other.images
-        self.annotations += other.annotations
-        self.detections += other.detections
-        self.timing += other.timing
-
 
 def _timing(rows: list[dict[str, float]]) -> dict:
     if not rows:
@@ -143,7 +135,7 @@ def evaluate(*, scenes: int, seed: int, segmenter: str = 'depth',
     """
     from tqdm import tqdm
 
-    generate_scene = scene_generator()
+    from ..sim.scene import generate_scene  # open3d: imported only when scenes are made
 
     if scenes < 1:
         raise ValueError(f'scenes must be >= 1, got {scenes}')
@@ -241,15 +233,6 @@ def evaluate(*, scenes: int, seed: int, segmenter: str = 'depth',
         'per_scene': per_scene,
     }
     return out
-
-
-def scene_generator():
-    """Return the sim package's ``generate_scene`` (from its scene module if not re-exported)."""
-    try:
-        from ..sim import generate_scene
-    except ImportError:
-        from ..sim.scene import generate_scene
-    return generate_scene
 
 
 #: Version of the scene cache files; files of another version are regenerated.
@@ -388,7 +371,7 @@ def _dump_failure(folder: Path, record: dict, scene, truth: metrics.GroundTruth,
     cv2.imwrite(str(stem) + '.png', img)
     detail = dict(record)
     detail['candidates'] = [
-        {'rank': r, 'pixel': [float(x) for x in c.pixel], 'score_z': float(c.score),
+        {'rank': r, 'pixel': [float(x) for x in c.pixel], 'score_z': float(c.rank_height_m),
          'instance': int(c.instance), 'object': s.pixel_id, 'matched': s.matched_id,
          'valid': s.valid, 'clearance_mm': round(s.clearance_m * 1e3, 2),
          'normal_error_deg': _finite(s.normal_error_deg, 2),

@@ -2,7 +2,8 @@
 Rejection filters: workspace, approach tilt, bin proximity and suction seal.
 
 Each check returns None when the grasp passes, or a short detail string naming
-the measured value when it fails; the pipeline attaches it to the candidate.
+the measured value when it fails; :func:`first_failed_filter` runs them in turn.
+The occlusion test that demotes a grasp in the ranking is here too.
 """
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ import numpy as np
 from .order_statistics import percentile
 from .surface_normal import PlaneFit
 from ..camera import backproject_depth, CameraIntrinsics, RigidTransform
-from ..config import BinConfig, SuctionConfig, WorkspaceConfig
+from ..config import BinConfig, PipelineConfig, SuctionConfig, WorkspaceConfig
+from ..types import RejectReason
 
 
 def check_workspace(position_base: np.ndarray, config: WorkspaceConfig) -> str | None:
@@ -79,7 +81,7 @@ def wall_distance_m(points_base: np.ndarray, config: BinConfig) -> np.ndarray:
 
 def can_occlude(u: np.ndarray, v: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics,
                 camera_to_base: RigidTransform, config: BinConfig, *, top_z: float,
-                below_top_m: float, wall_distance: float = 0.01) -> np.ndarray:
+                below_top_m: float, wall_distance: float) -> np.ndarray:
     """
     Tell which pixels could be a surface lying over an object with its top at ``top_z``.
 
@@ -178,6 +180,32 @@ def check_seal(depth: np.ndarray, intrinsics: CameraIntrinsics, plane: PlaneFit,
     above = percentile(d, 98.0)
     if above > 2 * tol:
         return f'something {above * 1000:.1f} mm above the cup plane'
+    return None
+
+
+def first_failed_filter(plane: PlaneFit, pose_camera: RigidTransform,
+                        pose_base: RigidTransform, depth: np.ndarray,
+                        intrinsics: CameraIntrinsics, config: PipelineConfig
+                        ) -> tuple[RejectReason, str] | None:
+    """
+    Return the first filter a grasp fails and what it measured, or None when it passes all.
+
+    The filters run cheapest first: workspace, approach tilt, bin, suction seal.
+    ``plane`` is the fitted surface and ``pose_camera`` the grasp pose on it
+    (camera frame), ``pose_base`` the same pose in the base frame.
+    """
+    position_base = pose_base.translation
+    checks = (
+        (RejectReason.OUTSIDE_WORKSPACE, lambda: check_workspace(position_base, config.workspace)),
+        (RejectReason.TILT, lambda: check_tilt(pose_base.rotation[:, 2],
+                                               max_tilt_deg=config.suction.max_tilt_deg)),
+        (RejectReason.ON_BIN, lambda: check_bin(position_base, config.bin)),
+        (RejectReason.SEAL, lambda: check_seal(depth, intrinsics, plane, pose_camera.translation,
+                                               config.suction)))
+    for reason, check in checks:
+        detail = check()
+        if detail:
+            return reason, detail
     return None
 
 

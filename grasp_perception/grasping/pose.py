@@ -56,10 +56,10 @@ def image_axis_on_plane(pixel: np.ndarray, axis_2d: np.ndarray, plane: PlaneFit,
     """
     u, v = np.asarray(pixel, dtype=np.float64).tolist()
     du, dv = np.asarray(axis_2d, dtype=np.float64).tolist()
-    k = intrinsics
-    a = plane.intersect_ray(np.array([(u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0]))
-    b = plane.intersect_ray(np.array([(u + step_px * du - k.cx) / k.fx,
-                                      (v + step_px * dv - k.cy) / k.fy, 1.0]))
+    fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+    a = plane.intersect_ray(np.array([(u - cx) / fx, (v - cy) / fy, 1.0]))
+    b = plane.intersect_ray(np.array([(u + step_px * du - cx) / fx,
+                                      (v + step_px * dv - cy) / fy, 1.0]))
     if a is None or b is None or np.linalg.norm(b - a) < 1e-12:
         return None
     return (b - a) / np.linalg.norm(b - a)
@@ -71,3 +71,19 @@ def grasp_pose(position: np.ndarray, normal: np.ndarray,
     # grasp_rotation() is orthonormal by construction: no re-validation needed.
     return RigidTransform._unchecked(grasp_rotation(normal, major_axis),
                                      np.asarray(position, dtype=np.float64))
+
+
+def pose_on_plane(plane: PlaneFit, pixel: np.ndarray, intrinsics: CameraIntrinsics, *,
+                  near: np.ndarray, axis_2d: np.ndarray | None = None,
+                  max_offset_m: float = 0.05) -> RigidTransform:
+    """
+    Grasp pose where the ray of ``pixel`` meets ``plane``, +X along image direction ``axis_2d``.
+
+    Where the ray misses the plane, or meets it more than ``max_offset_m`` from
+    ``near`` (the pixel's own depth point, camera frame), the pose is at ``near``.
+    """
+    position = plane.intersect_ray(intrinsics.backproject(pixel[0], pixel[1], 1.0))
+    if position is None or np.linalg.norm(position - near) > max_offset_m:
+        position = near
+    axis_3d = None if axis_2d is None else image_axis_on_plane(pixel, axis_2d, plane, intrinsics)
+    return grasp_pose(position, plane.normal, axis_3d)

@@ -300,13 +300,3 @@ def _refine_on_inliers(points: np.ndarray, normal: np.ndarray, point: np.ndarray
     if s[1] < 1e-9:
         return normal, point
     return _orient(vt[2], centre, viewpoint), centre
-
-
-def fit_plane(points: np.ndarray, *, method: str = 'theil_sen', n_subsets: int = 300,
-              viewpoint: np.ndarray | None = None, rng=None) -> PlaneFit:
-    """Fit a plane with ``method`` 'theil_sen' (robust) or 'lstsq' (baseline)."""
-    if method == 'theil_sen':
-        return theil_sen_plane(points, n_subsets=n_subsets, viewpoint=viewpoint, rng=rng)
-    if method == 'lstsq':
-        return lstsq_plane(points, viewpoint=viewpoint)
-    raise ValueError(f"method must be 'theil_sen' or 'lstsq', got {method!r}")

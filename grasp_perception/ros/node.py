@@ -51,9 +51,11 @@ from visualization_msgs.msg import MarkerArray
 
 from . import conversions as conv
 from .params import config_value, descriptor, ros_value
-from .sync import ApproximateTimeSync, LatestSlot, SharedResults
+from .sync import LatestSlot, SharedResults
+from .. import codec
 from ..config import from_flat, leaf_specs, PipelineConfig
 from ..pipeline import GraspPipeline
+from ..sync import ApproximateTimeSync
 from ..types import PipelineResult
 
 NODE_NAME = 'grasp_perception_node'
@@ -164,7 +166,7 @@ class GraspPerceptionNode(Node):
         self._stats_lock = threading.Lock()
         self._throttle = _Throttle()
         node_cfg = self.config.node
-        self._sync = ApproximateTimeSync(slop_ns=int(node_cfg.sync_slop_s * 1e9),
+        self._sync = ApproximateTimeSync(slop_ns=round(node_cfg.sync_slop_s * 1e9),
                                          queue_size=node_cfg.sync_queue_size)
         self._slot: LatestSlot[RawFrame] = LatestSlot()
         self._results: SharedResults[Outcome] = SharedResults()
@@ -318,7 +320,7 @@ class GraspPerceptionNode(Node):
             self._waiting_since = None  # frames waited for a call, not for the worker
         if (node_cfg.sync_slop_s, node_cfg.sync_queue_size) != (
                 old_node.sync_slop_s, old_node.sync_queue_size):
-            self._sync.configure(slop_ns=int(node_cfg.sync_slop_s * 1e9),
+            self._sync.configure(slop_ns=round(node_cfg.sync_slop_s * 1e9),
                                  queue_size=node_cfg.sync_queue_size)
         if node_cfg.diagnostics_period_s != old_node.diagnostics_period_s:
             # rclpy timers cannot change period: replace it.
@@ -339,7 +341,7 @@ class GraspPerceptionNode(Node):
         t0 = time.perf_counter()
         self._counts[stream] += 1
         try:
-            stamp = conv.header_stamp_ns(raw)
+            stamp = codec.header_stamp_ns(raw)
         except ValueError as exc:
             self._report_bad(f'{stream} image: {exc}', frame=False)
             return
@@ -413,41 +415,16 @@ class GraspPerceptionNode(Node):
         color = _deserialize(frame.color, Image)
         depth_msg = _deserialize(frame.depth, Image)
         self._camera_frame = _clip(color.header.frame_id, 120)
-        if info is None:
-            raise ValueError(f'no camera_info received on {self._topic(INFO_TOPIC)}')
-        rgb = conv.image_to_rgb(color)
-        depth = conv.image_to_depth(depth_msg)
-        if rgb.shape[:2] != depth.shape:
-            raise ValueError(
-                f'colour image is {rgb.shape[1]}x{rgb.shape[0]} but depth is '
-                f'{depth.shape[1]}x{depth.shape[0]}')
-        try:
-            intrinsics = conv.camera_info_to_intrinsics(info)
-        except ValueError as exc:
-            raise ValueError(f'{self._topic(INFO_TOPIC)}: {exc}') from None
-        if intrinsics.shape != depth.shape:
-            raise ValueError(
-                f'camera_info is {intrinsics.width}x{intrinsics.height} but the images are '
-                f'{depth.shape[1]}x{depth.shape[0]}')
-        if not np.isfinite(depth).any():
-            # The encoding is a known one by now: no need to quote it.
-            raise ValueError(f'depth image ({depth_msg.encoding}) has no valid pixel '
-                             '(all zero or NaN)')
+        rgb, depth, intrinsics = codec.decode_frame(color, depth_msg, info,
+                                                    info_source=self._topic(INFO_TOPIC))
         return color.header, rgb, depth, intrinsics
-
-    def _target(self, camera_frame: str) -> tuple[str, str]:
-        """``('base'|'camera', frame_id)`` of the published poses."""
-        target = self.config.frames.target_frame
-        if not target or target == camera_frame:
-            return 'camera', camera_frame
-        return 'base', target
 
     def _process(self, frame: RawFrame) -> tuple[Outcome, np.ndarray | None, float]:
         """Decode and run the pipeline; returns the outcome, the RGB and overhead (s)."""
         t0 = time.perf_counter()
         try:
             header, rgb, depth, intrinsics = self._decode(frame)
-            kind, target = self._target(header.frame_id)
+            kind, target = codec.resolve_target(self.config.frames, header.frame_id)
         except ValueError as exc:
             return Outcome(frame.stamp_ns, error=str(exc), kind='bad_frame'), None, 0.0
         t1 = time.perf_counter()
@@ -578,15 +555,10 @@ class GraspPerceptionNode(Node):
     @staticmethod
     def _grasps_json(outcome: Outcome) -> dict:
         header = outcome.header
-        grasps = []
-        for cand in outcome.result.accepted:
-            pose = conv.candidate_pose(cand, target=outcome.target)
-            grasps.append({'position': [round(float(v), 6) for v in pose.translation],
-                           'quaternion': [round(float(v), 6) for v in pose.quaternion],
-                           'score': round(float(cand.score), 6)})
-        stamp_ns = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+        stamp_ns = codec.stamp_ns(header.stamp)
         return {'frame': header.frame_id, 'stamp': stamp_ns * 1e-9, 'stamp_ns': stamp_ns,
-                'grasps': grasps}
+                'grasps': [codec.grasp_json(c, target=outcome.target)
+                           for c in outcome.result.accepted]}
 
     # -- problems and diagnostics -----------------------------------------------------
     def _report_bad(self, message: str, *, frame: bool = True) -> None:

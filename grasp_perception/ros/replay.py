@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 from collections import OrderedDict
-import importlib
 from pathlib import Path
 import signal
 import sys
@@ -28,8 +27,9 @@ from typing import Callable, Iterator, Sequence
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 
-from .conversions import header_stamp_ns, with_header_stamp
+from .conversions import message_class
 from ..bag import check_bag_path
+from ..codec import header_stamp_ns, with_header_stamp
 
 PublishHook = Callable[[str, bytes, int], None]
 
@@ -43,15 +43,6 @@ def parse_remaps(items: Sequence[str] | None) -> dict[str, str]:
             raise ValueError(f'remap {item!r} is not OLD:=NEW')
         remaps[old] = new
     return remaps
-
-
-def message_class(msgtype: str) -> type:
-    """Import the rclpy message class of ``pkg/msg/Name`` (ValueError if not installed)."""
-    pkg, kind, name = (msgtype.split('/') + ['', ''])[:3]
-    try:
-        return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
-    except (ImportError, AttributeError, ValueError):
-        raise ValueError(f'message type {msgtype!r} is not installed') from None
 
 
 def _has_header_first(cls: type) -> bool:

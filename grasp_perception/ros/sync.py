@@ -1,137 +1,17 @@
 """
-ROS-free frame synchronisation: approximate-time pairing and a newest-frame slot.
+Hand-over of frames in the node: a newest-frame slot and single-flight shared results.
 
-``message_filters`` is not on PyPI, so the node pairs colour and depth here. Both
-classes are thread-safe and keep bounded state, so a slow consumer drops (and
-counts) old frames instead of queueing them.
+Both are thread-safe and keep bounded state, so a slow consumer drops (and counts)
+old frames instead of queueing them. Colour and depth are paired before, by
+:class:`grasp_perception.sync.ApproximateTimeSync` (shared with ``process``).
 """
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass
 import threading
-import time
-from typing import Any, Generic, TypeVar
+from typing import Generic, TypeVar
 
 T = TypeVar('T')
 R = TypeVar('R')
-
-
-@dataclass
-class SyncStats:
-    """Counters of an :class:`ApproximateTimeSync`."""
-
-    pairs: int = 0
-    #: Messages discarded without a partner (queue overflow or older than a pair).
-    dropped: int = 0
-    #: Times the stamps jumped backwards (bag loop, sim reset) and the queues were reset.
-    resets: int = 0
-
-
-class ApproximateTimeSync:
-    """
-    Pair colour and depth messages whose stamps differ by at most ``slop_ns``.
-
-    Each arriving message is matched against the other stream's queue; the closest
-    partner within the slop forms a pair, and everything queued at or before the
-    pair is discarded (a later message cannot pair with an older one). Unmatched
-    messages wait in bounded queues of ``queue_size``.
-
-    Parameters
-    ----------
-    slop_ns : int
-        Largest stamp difference of a pair (nanoseconds, >= 0).
-    queue_size : int
-        Unpaired messages kept per stream (>= 1).
-    max_wait_s : float
-        An unpaired message older than this (by arrival, not stamp) is dropped: its
-        partner is lost, and it should not hold an image's memory for ever.
-
-    """
-
-    STREAMS = ('color', 'depth')
-
-    def __init__(self, *, slop_ns: int, queue_size: int = 10, max_wait_s: float = 2.0) -> None:
-        """Start with empty queues."""
-        if not max_wait_s > 0:
-            raise ValueError(f'max_wait_s={max_wait_s} must be > 0')
-        self._max_wait_ns = int(max_wait_s * 1e9)
-        self._lock = threading.Lock()
-        self.stats = SyncStats()
-        self._queues: dict[str, deque] = {}
-        self._last_pair_ns: int | None = None
-        self.configure(slop_ns=slop_ns, queue_size=queue_size)
-
-    def configure(self, *, slop_ns: int, queue_size: int) -> None:
-        """Change the slop and queue size (queues are kept, trimmed to the new size)."""
-        if slop_ns < 0:
-            raise ValueError(f'slop_ns={slop_ns} must be >= 0')
-        if queue_size < 1:
-            raise ValueError(f'queue_size={queue_size} must be >= 1')
-        with self._lock:
-            self.slop_ns = int(slop_ns)
-            self.queue_size = int(queue_size)
-            for name in self.STREAMS:
-                old = self._queues.get(name, ())
-                self._queues[name] = deque(old, maxlen=self.queue_size)
-                self.stats.dropped += max(0, len(old) - self.queue_size)
-
-    def add(self, stream: str, stamp_ns: int, item: Any) -> tuple[int, Any, Any] | None:
-        """
-        Add one message; return ``(stamp_ns, color_item, depth_item)`` when it pairs.
-
-        The pair's stamp is the colour message's stamp.
-        """
-        if stream not in self.STREAMS:
-            raise ValueError(f'stream must be one of {self.STREAMS}, got {stream!r}')
-        other = 'depth' if stream == 'color' else 'color'
-        stamp_ns = int(stamp_ns)
-        with self._lock:
-            if self._last_pair_ns is not None and stamp_ns < self._last_pair_ns - self.slop_ns:
-                # Time went backwards (looped bag): start afresh rather than drop forever.
-                self.stats.resets += 1
-                self.stats.dropped += sum(len(q) for q in self._queues.values())
-                for q in self._queues.values():
-                    q.clear()
-                self._last_pair_ns = None
-            now = time.monotonic_ns()
-            for q in self._queues.values():
-                while q and now - q[0][2] > self._max_wait_ns:
-                    q.popleft()
-                    self.stats.dropped += 1
-            queue = self._queues[other]
-            best = None
-            for index, (stamp, _, _) in enumerate(queue):
-                diff = abs(stamp - stamp_ns)
-                if diff <= self.slop_ns and (best is None or diff < best[1]):
-                    best = (index, diff)
-            if best is None:
-                # Stamps only grow per stream: what the other stream queued more than the
-                # slop before this message can pair with nothing any more. Dropping it
-                # now keeps the queues (whole images) from sitting full for ever.
-                keep = [e for e in queue if e[0] >= stamp_ns - self.slop_ns]
-                self.stats.dropped += len(queue) - len(keep)
-                queue.clear()
-                queue.extend(keep)
-                mine = self._queues[stream]
-                if len(mine) == mine.maxlen:
-                    self.stats.dropped += 1
-                mine.append((stamp_ns, item, now))
-                return None
-            partner_stamp, partner, _ = queue[best[0]]
-            # Discard what can no longer pair: the partner and everything older in both.
-            newest = max(stamp_ns, partner_stamp)
-            for name in self.STREAMS:
-                q = self._queues[name]
-                keep = [e for e in q if e[0] > newest]
-                self.stats.dropped += len(q) - len(keep) - (1 if name == other else 0)
-                q.clear()
-                q.extend(keep)
-            self.stats.pairs += 1
-            self._last_pair_ns = newest
-            if stream == 'color':
-                return stamp_ns, item, partner
-            return partner_stamp, partner, item
 
 
 class LatestSlot(Generic[T]):

@@ -1,27 +1,33 @@
 """
 Geometry steps of the depth segmenter: filling, points, normals, support plane, bin.
 
-Vector images are kept as tuples of three (H, W) float32 planes (x, y, z): per-channel
-arithmetic on contiguous planes is several times faster than on (H, W, 3) arrays.
+Vector images (points, normals) are kept as tuples of three (H, W) float32 channels
+(x, y, z): per-channel arithmetic on contiguous arrays is several times faster than on
+(H, W, 3) arrays. Planes are (4,) ``[a, b, c, d]``: unit normal towards the camera and
+``points @ [a, b, c] + d`` the height above the plane (m).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-Planes = tuple[np.ndarray, np.ndarray, np.ndarray]
+from ._depth_tuning import DepthSegmenterTuning
+
+#: A vector image: x, y and z channels, each (H, W) float32.
+VectorImage = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def fill_invalid(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fill_invalid(depth: np.ndarray, valid: np.ndarray, *, tuning: DepthSegmenterTuning
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """
     Fill invalid pixels (normalised box convolution) so that filters do not smear NaN.
 
     Returns
     -------
-    z : (H, W) float32 depth, every pixel finite; pixels still empty after three passes
-        take the farthest valid depth
-    solid : (H, W) bool, ``valid`` plus the small holes (at least half of their 5x5
-        neighbourhood valid), which are treated as measured
+    z : (H, W) float32 depth, every pixel finite; pixels still empty after the passes
+        (``tuning.fill_boxes_px``) take the farthest valid depth
+    solid : (H, W) bool, ``valid`` plus the small holes (``tuning.solid_share`` of their
+        first box valid), which are treated as measured
 
     """
     z = np.where(valid, depth, 0.0).astype(np.float32)
@@ -30,11 +36,12 @@ def fill_invalid(depth: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.n
     w = valid.astype(np.float32)
     hole = ~valid
     solid = valid.copy()
-    for k in (5, 11, 31):
+    boxes = tuning.fill_boxes_px
+    for k in boxes:
         num = cv2.boxFilter(z * w, -1, (k, k), normalize=False)
         den = cv2.boxFilter(w, -1, (k, k), normalize=False)
-        if k == 5:
-            solid |= den >= 12.5
+        if k == boxes[0]:
+            solid |= den >= tuning.solid_share * k * k
         fill = hole & (den > 0.5)
         z[fill] = num[fill] / den[fill]
         w[fill] = 1.0
@@ -55,17 +62,17 @@ def rays(shape: tuple[int, int], fx: float, fy: float, cx: float, cy: float
     return x[None, :], y[:, None]
 
 
-def point_planes(z: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray) -> Planes:
-    """Points (m, camera optical frame) of depth ``z`` as three (H, W) planes."""
+def camera_points(z: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray) -> VectorImage:
+    """Points (m, camera optical frame) of depth ``z``."""
     return z * ray_x, z * ray_y, z
 
 
-def dot(a: Planes, b: Planes) -> np.ndarray:
-    """Return the per-pixel dot product of two plane triples."""
+def dot(a: VectorImage, b: VectorImage) -> np.ndarray:
+    """Return the per-pixel dot product of two vector images."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def smoothed_normals(points: Planes, *, radius: int) -> Planes:
+def smoothed_normals(points: VectorImage, *, radius: int) -> VectorImage:
     """
     Compute unit normals facing the camera from central differences of box-filtered points.
 
@@ -96,14 +103,14 @@ def _diff(p: np.ndarray, r: int, axis: int) -> np.ndarray:
             - np.take(p, np.maximum(idx - r, 0), axis=axis))
 
 
-def fit_support_plane(points: np.ndarray, *, threshold: float, iterations: int = 200,
-                      max_tilt_deg: float = 12.0, border: np.ndarray | None = None,
-                      max_border: float = 0.1, seed: int = 0) -> np.ndarray | None:
+def fit_support_plane(points: np.ndarray, *, threshold: float, border: np.ndarray,
+                      tuning: DepthSegmenterTuning) -> np.ndarray | None:
     """
     RANSAC plane of the bin floor: a large plane facing the camera with nothing under it.
 
-    The score of a plane is its inlier count minus twice the number of points more than
-    ``2 * threshold`` below it.
+    The score of a plane is its inlier count minus ``tuning.ransac_below_weight`` per
+    point more than ``tuning.ransac_below`` thresholds below it; planes whose normal is
+    more than ``tuning.ransac_max_tilt_deg`` off the optical axis (bin walls) are skipped.
 
     Parameters
     ----------
@@ -111,33 +118,27 @@ def fit_support_plane(points: np.ndarray, *, threshold: float, iterations: int =
         Candidate points, camera optical frame (m).
     threshold : float
         Inlier distance (m).
-    iterations : int
-        RANSAC hypotheses.
-    max_tilt_deg : float
-        Planes whose normal is farther than this from the optical axis are skipped
-        (bin walls).
-    border : (M, 3) float, optional
-        Points near the image border: a plane holding more than ``max_border`` of them
-        (within half the threshold) is the table around the bin, not its floor.
-    max_border : float
-        Largest share of ``border`` a floor plane may hold.
-    seed : int
-        Seed of the hypothesis sampling.
+    border : (M, 3) float
+        Points near the image border: a plane holding more than
+        ``tuning.border_max_share`` of them (within ``tuning.border_band`` thresholds)
+        is the table around the bin, not its floor.
+    tuning : DepthSegmenterTuning
+        The ``ransac_*`` and ``border_*`` constants.
 
     Returns
     -------
-    (4,) float64 ``[a, b, c, d]`` with unit normal towards the camera, so that
-    ``points @ [a, b, c] + d`` is the height above the plane (m); None if no plane.
+    (4,) float64 plane (see the module docstring); None if no plane.
 
     """
+    t = tuning
     points = np.asarray(points, dtype=np.float64)
-    if border is not None:
-        border = np.asarray(border, dtype=np.float64)
-    if len(points) < 50:
+    border = np.asarray(border, dtype=np.float64)
+    if len(points) < t.ransac_min_points:
         return None
-    rng = np.random.default_rng(seed)
-    test = points[rng.choice(len(points), size=min(len(points), 1000), replace=False)]
-    idx = rng.integers(0, len(points), size=(iterations, 3))
+    rng = np.random.default_rng(t.ransac_seed)
+    test = points[rng.choice(len(points), size=min(len(points), t.ransac_test_points),
+                             replace=False)]
+    idx = rng.integers(0, len(points), size=(t.ransac_iterations, 3))
     p0, p1, p2 = points[idx[:, 0]], points[idx[:, 1]], points[idx[:, 2]]
     n = np.cross(p1 - p0, p2 - p0)
     norm = np.linalg.norm(n, axis=1)
@@ -145,7 +146,7 @@ def fit_support_plane(points: np.ndarray, *, threshold: float, iterations: int =
     n = n[ok] / norm[ok, None]
     p0 = p0[ok]
     n[n[:, 2] > 0] *= -1
-    ok = -n[:, 2] > np.cos(np.deg2rad(max_tilt_deg))
+    ok = -n[:, 2] > np.cos(np.deg2rad(t.ransac_max_tilt_deg))
     n, p0 = n[ok], p0[ok]
     if len(n) == 0:
         return None
@@ -153,15 +154,16 @@ def fit_support_plane(points: np.ndarray, *, threshold: float, iterations: int =
     res = test @ n.T + d
     # The floor holds many points and has (almost) nothing under it: object tops and
     # planes slanting through the floor leave floor points below them.
-    score = (np.abs(res) < threshold).sum(axis=0) - 2.0 * (res < -2.0 * threshold).sum(axis=0)
-    if border is not None and len(border) >= 20:
-        # Tight: the table lies only about a floor thickness below the floor.
-        on_border = (np.abs(border @ n.T + d) < 0.5 * threshold).mean(axis=0)
-        if (on_border <= max_border).any():
-            score = np.where(on_border <= max_border, score, -np.inf)
+    score = ((np.abs(res) < threshold).sum(axis=0)
+             - t.ransac_below_weight * (res < -t.ransac_below * threshold).sum(axis=0))
+    if len(border) >= t.border_min_points:
+        on_border = (np.abs(border @ n.T + d) < t.border_band * threshold).mean(axis=0)
+        if (on_border <= t.border_max_share).any():
+            score = np.where(on_border <= t.border_max_share, score, -np.inf)
     best = int(np.argmax(score))
     plane = np.append(n[best], d[best])
-    for tol in (2.0 * threshold, threshold):
+    for band in t.ransac_refit_bands:
+        tol = band * threshold
         inl = points[np.abs(points @ plane[:3] + plane[3]) < tol]
         if len(inl) < 3:
             break
@@ -179,14 +181,15 @@ def plane_height(plane: np.ndarray, z: np.ndarray, ray_x: np.ndarray,
     return z * (a * ray_x + b * ray_y + c) + d
 
 
-def bin_footprint(points: Planes, floor: np.ndarray, plane: np.ndarray, *,
-                  margin: float) -> np.ndarray | None:
+def bin_footprint(points: VectorImage, floor: np.ndarray, plane: np.ndarray, *,
+                  margin: float, tuning: DepthSegmenterTuning) -> np.ndarray | None:
     """
     (H, W) bool: points whose projection on the floor lies inside the bin's footprint.
 
     The footprint is the minimum-area rectangle of the floor pixels in the plane's
     coordinates, shrunk by ``margin`` (m): the walls stand on its border, the rim and
-    anything outside the bin project outside it. None when the floor is too small.
+    anything outside the bin project outside it. None when the floor is too small
+    (``tuning.footprint_min_points``).
     """
     n = plane[:3]
     a = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
@@ -195,9 +198,9 @@ def bin_footprint(points: Planes, floor: np.ndarray, plane: np.ndarray, *,
     u = points[0] * np.float32(a[0]) + points[1] * np.float32(a[1]) + points[2] * np.float32(a[2])
     v = points[0] * np.float32(b[0]) + points[1] * np.float32(b[1]) + points[2] * np.float32(b[2])
     fl = np.stack([u[floor], v[floor]], axis=1)
-    if len(fl) < 20:
+    if len(fl) < tuning.footprint_min_points:
         return None
-    (cx, cy), (w, h), ang = cv2.minAreaRect(fl[::9].astype(np.float32))
+    (cx, cy), (w, h), ang = cv2.minAreaRect(fl[::tuning.footprint_stride].astype(np.float32))
     t = np.deg2rad(ang)
     c, s = np.float32(np.cos(t)), np.float32(np.sin(t))
     du, dv = u - np.float32(cx), v - np.float32(cy)
@@ -219,8 +222,7 @@ def cell_floor_plane(camera_to_base, bin_center: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    (4,) float64 ``[a, b, c, d]`` as :func:`fit_support_plane` gives it: unit normal
-    (base +Z in the camera frame) and ``points @ [a, b, c] + d`` the height (m).
+    (4,) float64 plane (see the module docstring): base +Z in the camera frame.
 
     """
     rot = np.asarray(camera_to_base.rotation, dtype=np.float64)
@@ -230,39 +232,38 @@ def cell_floor_plane(camera_to_base, bin_center: np.ndarray) -> np.ndarray:
     return np.append(n, -n @ p)
 
 
-def refine_floor_plane(prior: np.ndarray, points: np.ndarray, *, search_m: float = 0.015,
-                       max_shift_m: float = 0.02, max_tilt_deg: float = 4.0
-                       ) -> np.ndarray:
+def refine_floor_plane(prior: np.ndarray, points: np.ndarray, *,
+                       tuning: DepthSegmenterTuning) -> np.ndarray:
     """
     Robust plane fit on the points near a prior floor plane (calibration errors).
+
+    The fit starts on the points within ``tuning.floor_search_m`` of the prior; each
+    round's band is a few sigmas of the spread below the last fit (``floor_fit_*``).
 
     Parameters
     ----------
     prior : (4,) float
-        Floor plane ``[a, b, c, d]`` (unit normal towards the camera).
+        Floor plane (see the module docstring).
     points : (N, 3) float
         Candidate floor points, camera optical frame (m).
-    search_m : float
-        Points within this of the prior start the fit (m).
-    max_shift_m : float
-        A fit that moves the floor under the image centre by more than this is refused.
-    max_tilt_deg : float
-        A fit that tilts the normal by more than this is refused.
+    tuning : DepthSegmenterTuning
+        The ``floor_*`` constants.
 
     Returns
     -------
     (4,) float64 refined plane, or ``prior`` when too few points support a fit or the fit
-    is refused.
+    moves or tilts the floor too far (``tuning.floor_max_shift_m``, ``floor_max_tilt_deg``).
 
     """
+    t = tuning
     prior = np.asarray(prior, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
     plane = prior
-    tol = search_m
-    for _ in range(4):
+    tol = t.floor_search_m
+    for _ in range(t.floor_fit_rounds):
         res = points @ plane[:3] + plane[3]
         inl = points[np.abs(res) < tol]
-        if len(inl) < 200:
+        if len(inl) < t.floor_fit_min_points:
             return prior
         c = inl.mean(axis=0)
         _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
@@ -271,31 +272,35 @@ def refine_floor_plane(prior: np.ndarray, points: np.ndarray, *, search_m: float
         r = inl @ n + plane[3]
         # Objects lie above the floor only: the spread below it is the sensor noise.
         below = r[r < 0]
-        sigma = np.sqrt(np.mean(below ** 2)) if len(below) > 20 else tol / 3.0
-        tol = float(np.clip(2.5 * sigma, 0.002, search_m))
+        sigma = (np.sqrt(np.mean(below ** 2)) if len(below) > t.floor_fit_noise_points
+                 else tol / t.floor_fit_fallback_sigmas)
+        tol = float(np.clip(t.floor_fit_band_sigmas * sigma, t.floor_fit_min_band_m,
+                            t.floor_search_m))
     tilt = np.degrees(np.arccos(np.clip(plane[:3] @ prior[:3], -1.0, 1.0)))
     # Compare the two planes' heights along the optical axis.
     shift = abs(plane[3] / plane[2] - prior[3] / prior[2]) if abs(plane[2]) > 1e-6 else np.inf
-    if tilt > max_tilt_deg or shift > max_shift_m:
+    if tilt > t.floor_max_tilt_deg or shift > t.floor_max_shift_m:
         return prior
     return plane
 
 
-def cell_footprint(points: Planes, normals: Planes, valid: np.ndarray, camera_to_base,
-                   bin_center: np.ndarray, bin_yaw_deg: float, bin_size: np.ndarray, *,
-                   margin: float, search_m: float = 0.03) -> np.ndarray:
+def cell_footprint(points: VectorImage, normals: VectorImage, valid: np.ndarray,
+                   camera_to_base, bin_center: np.ndarray, bin_yaw_deg: float,
+                   bin_size: np.ndarray, *, margin: float, tuning: DepthSegmenterTuning
+                   ) -> np.ndarray:
     """
     (H, W) bool: points inside the calibrated bin's inner footprint.
 
-    Each wall's position is refined from the steep points found within ``search_m`` of
-    its calibrated position (the outer 80th percentile, since object faces next to a
-    wall lie inside it), then the footprint is shrunk by ``margin`` (m).
+    Each wall's position is refined from the steep points found within
+    ``tuning.wall_search_m`` of its calibrated position (an outer percentile, since
+    object faces next to a wall lie inside it), then the footprint is shrunk by
+    ``margin`` (m).
 
     Parameters
     ----------
-    points : (H, W) float32 planes
+    points : VectorImage
         Points, camera optical frame (m).
-    normals : (H, W) float32 planes
+    normals : VectorImage
         Unit normals, camera optical frame.
     valid : (H, W) bool
         Measured pixels.
@@ -309,8 +314,8 @@ def cell_footprint(points: Planes, normals: Planes, valid: np.ndarray, camera_to
         Inner length, width and wall height (m).
     margin : float
         Shrink of the footprint (m).
-    search_m : float
-        How far from its calibrated position a wall is looked for (m).
+    tuning : DepthSegmenterTuning
+        The ``wall_*`` constants and ``steep_max_up``.
 
     """
     rot = np.asarray(camera_to_base.rotation, dtype=np.float64)
@@ -326,17 +331,18 @@ def cell_footprint(points: Planes, normals: Planes, valid: np.ndarray, camera_to
     up = sum(np.float32(m[2, j]) * normals[j] for j in range(3))
     half = np.asarray(bin_size[:2], dtype=np.float64) / 2.0
     wall_h = float(bin_size[2])
-    steep = valid & (np.abs(up) < 0.3) & (q[2] > 0.015) & (q[2] < wall_h - 0.01)
+    steep = (valid & (np.abs(up) < tuning.steep_max_up) & (q[2] > tuning.wall_min_height_m)
+             & (q[2] < wall_h - tuning.wall_top_margin_m))
     limits = []
     for axis in (0, 1):
         other = q[1 - axis]
-        along = np.abs(other) < half[1 - axis] - 0.02
+        along = np.abs(other) < half[1 - axis] - tuning.wall_corner_margin_m
         for sign in (1.0, -1.0):
             c = sign * q[axis]
-            near = steep & along & (np.abs(c - half[axis]) < search_m)
+            near = steep & along & (np.abs(c - half[axis]) < tuning.wall_search_m)
             vals = c[near]
-            limits.append(float(np.percentile(vals, 80)) if len(vals) >= 30
-                          else float(half[axis]))
+            limits.append(float(np.percentile(vals, tuning.wall_percentile))
+                          if len(vals) >= tuning.wall_min_points else float(half[axis]))
     inside = ((q[0] < limits[0] - margin) & (-q[0] < limits[1] - margin)
               & (q[1] < limits[2] - margin) & (-q[1] < limits[3] - margin))
     return inside

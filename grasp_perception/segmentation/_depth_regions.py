@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ._depth_geometry import Planes
+from ._depth_geometry import VectorImage
+from ._depth_tuning import DepthSegmenterTuning
 from ..config import DepthSegmenterConfig
 
 
@@ -36,7 +37,8 @@ def grow_labels(seeds: np.ndarray, domain: np.ndarray, *, max_distance: float) -
     return out
 
 
-def region_moments(labels: np.ndarray, points: Planes, usable: np.ndarray) -> np.ndarray:
+def region_moments(labels: np.ndarray, points: VectorImage, usable: np.ndarray
+                   ) -> np.ndarray:
     """
     Point moments of each region's ``usable`` pixels, to fit (and merge) region planes.
 
@@ -44,7 +46,7 @@ def region_moments(labels: np.ndarray, points: Planes, usable: np.ndarray) -> np
     ----------
     labels : (H, W) int32
         Region labels, 0 = none.
-    points : (H, W) float32 planes
+    points : VectorImage
         Points, camera optical frame (m).
     usable : (H, W) bool
         Pixels with trustworthy points (off edges, measured).
@@ -63,14 +65,14 @@ def region_moments(labels: np.ndarray, points: Planes, usable: np.ndarray) -> np
     return np.stack([np.bincount(lab, weights=c, minlength=m) for c in cols], axis=1)
 
 
-def moment_planes(moments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def moment_planes(moments: np.ndarray, *, min_px: int) -> tuple[np.ndarray, np.ndarray]:
     """
     Least-squares planes of :func:`region_moments`.
 
     Returns
     -------
     planes : (M, 4) float64 ``[a, b, c, d]``, unit normal towards the camera; zero rows
-        for regions with fewer than 10 pixels
+        for regions with fewer than ``min_px`` pixels
     rms : (M,) float64 rms distance (m) of the pixels to their plane, inf where there is
         no plane
 
@@ -90,23 +92,25 @@ def moment_planes(moments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     normal[np.einsum('ij,ij->i', normal, mean) > 0] *= -1
     planes = np.concatenate([normal, -np.einsum('ij,ij->i', normal, mean)[:, None]], axis=1)
     rms = np.sqrt(np.maximum(w[:, 0], 0.0))
-    bad = n < 10
+    bad = n < min_px
     planes[bad] = 0.0
     rms[bad] = np.inf
     return planes, rms
 
 
-def _flat_planes(moments: np.ndarray, cfg: DepthSegmenterConfig
+def _flat_planes(moments: np.ndarray, cfg: DepthSegmenterConfig, t: DepthSegmenterTuning
                  ) -> tuple[np.ndarray, np.ndarray]:
     """
     Least-squares planes of :func:`region_moments`, and which regions are flat.
 
-    Flat: rms distance to the plane under 1.5 ``depth_edge_m`` per metre of range (at
-    least 0.1 m). Returns (M, 4) planes (see :func:`moment_planes`) and (M,) bool.
+    Flat: rms distance to the plane under ``t.flat_rms_factor`` ``depth_edge_m`` per
+    metre of range (at least ``t.flat_min_range_m``). Returns (M, 4) planes (see
+    :func:`moment_planes`) and (M,) bool.
     """
-    planes, rms = moment_planes(moments)
+    planes, rms = moment_planes(moments, min_px=t.plane_min_px)
     zc = moments[:, 3] / np.maximum(moments[:, 0], 1.0)
-    return planes, rms < 1.5 * cfg.depth_edge_m * np.maximum(zc, 0.1)
+    tol = t.flat_rms_factor * cfg.depth_edge_m * np.maximum(zc, t.flat_min_range_m)
+    return planes, rms < tol
 
 
 def _pairs(offset: int):
@@ -120,10 +124,10 @@ def _pairs(offset: int):
 _SUMS = ('count', 'near', 'step', 'concave', 'dot', 'chroma', 'coplanar', 'lo_near', 'hi_near')
 
 
-def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: Planes,
-                    normals: Planes, rgb: np.ndarray, *, offset: int,
-                    planes: np.ndarray | None = None, plane_tol: float = 0.006,
-                    near_offset: int = 2, step_tol: float = 0.004) -> dict:
+def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: VectorImage,
+                    normals: VectorImage, rgb: np.ndarray, *, offset: int,
+                    near_offset: int, region_planes: np.ndarray, plane_tol: float,
+                    step_tol: float, concave_min: float) -> dict:
     """
     Sum the statistics of the boundaries between neighbouring regions.
 
@@ -132,14 +136,15 @@ def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: Planes,
     ``near_offset`` px apart for the depth steps and the outline lengths (close, so that
     across a narrow part no pair spans the part's own side edges). Returns a dict of
     (P,) arrays over region pairs: ``a``, ``b`` (labels, a < b), ``count`` (far pairs),
-    ``near`` (near pairs), and the sums over the far pairs of ``concave`` (concave
-    pairs), ``dot`` (normal dot product), ``chroma`` (rgb-chromaticity distance) and,
-    with ``planes`` ((max_label + 1, 4) region planes), ``coplanar`` (pairs whose points
-    lie within ``plane_tol`` per metre of range of the other region's plane); ``step``
-    sums the near pairs across a depth-step edge, ``lo_near`` and ``hi_near`` those where
-    the pixel of label ``a`` (``b``) is nearer than the other by more than ``step_tol``
-    per metre of range. ``perimeter`` (max_label + 1,) counts
-    each region's near boundary pairs (with any other label, background included).
+    ``near`` (near pairs), and the sums over the far pairs of ``concave`` (pairs whose
+    normals turn towards each other by more than ``concave_min``), ``dot`` (normal dot
+    product), ``chroma`` (rgb-chromaticity distance) and ``coplanar`` (pairs whose points
+    lie within ``plane_tol`` per metre of range of the other region's plane in
+    ``region_planes``, (max_label + 1, 4)); ``step`` sums the near pairs across a
+    depth-step edge, ``lo_near`` and ``hi_near`` those where the pixel of label ``a``
+    (``b``) is nearer than the other by more than ``step_tol`` per metre of range.
+    ``perimeter`` (max_label + 1,) counts each region's near boundary pairs (with any
+    other label, background included).
     """
     m = int(labels.max()) + 1
     h, w = labels.shape
@@ -184,15 +189,13 @@ def pair_statistics(labels: np.ndarray, steps: np.ndarray, points: Planes,
         ndot = na[0] * nb[0] + na[1] * nb[1] + na[2] * nb[2]
         dc = [c[i] - c[j] for c in chrom]
         chroma = np.sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2])
-        copl = np.zeros(len(la))
-        if planes is not None:
-            qa = planes[lb]
-            qb = planes[la]
-            ra = np.abs(pa[0] * qa[:, 0] + pa[1] * qa[:, 1] + pa[2] * qa[:, 2] + qa[:, 3])
-            rb = np.abs(pb[0] * qb[:, 0] + pb[1] * qb[:, 1] + pb[2] * qb[:, 2] + qb[:, 3])
-            copl = np.maximum(ra, rb) < plane_tol * pa[2]
-        add(la, lb, count=np.ones(len(la)), concave=conv < -0.2, dot=ndot, chroma=chroma,
-            coplanar=copl)
+        qa = region_planes[lb]
+        qb = region_planes[la]
+        ra = np.abs(pa[0] * qa[:, 0] + pa[1] * qa[:, 1] + pa[2] * qa[:, 2] + qa[:, 3])
+        rb = np.abs(pb[0] * qb[:, 0] + pb[1] * qb[:, 1] + pb[2] * qb[:, 2] + qb[:, 3])
+        copl = np.maximum(ra, rb) < plane_tol * pa[2]
+        add(la, lb, count=np.ones(len(la)), concave=conv < -concave_min, dot=ndot,
+            chroma=chroma, coplanar=copl)
     perimeter = np.zeros(m)
     s = max(int(near_offset), 1)
     for axis, ia, ib in _pairs(s):
@@ -250,8 +253,8 @@ def _relabel_stats(stats: dict, root: np.ndarray) -> dict:
 
 
 def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
-                  moments: np.ndarray, chroma: np.ndarray, max_rounds: int = 4,
-                  bridge_gap_px: float = 0.0) -> np.ndarray:
+                  tuning: DepthSegmenterTuning, moments: np.ndarray, chroma: np.ndarray,
+                  bridge_gap_px: float) -> np.ndarray:
     """
     Merge neighbouring regions whose boundary shows no object separation.
 
@@ -264,8 +267,8 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
     between them are one surface whatever their colours and whatever the normals at the
     boundary (smeared next to colour edges and invalid bands) say: prints, labels and
     tape, while objects side by side at one height leave a gap. Merging runs in rounds on
-    the merged regions' summed statistics, so that a label is merged once the pieces of
-    the box around it are.
+    the merged regions' summed statistics (at most ``tuning.merge_rounds``), so that a
+    label is merged once the pieces of the box around it are.
 
     Parameters
     ----------
@@ -275,13 +278,13 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
         :func:`pair_statistics` of ``labels``.
     cfg : DepthSegmenterConfig
         Merge thresholds.
+    tuning : DepthSegmenterTuning
+        The fixed merge constants.
     moments : (max_label + 1, 10) float64
         :func:`region_moments` of ``labels``.
     chroma : (max_label + 1, 5) float64
         Per region: pixel count, sums of the rgb chromaticity and of the grey level
         (see ``_region_chroma`` in depth.py).
-    max_rounds : int
-        Most merge rounds.
     bridge_gap_px : float
         With a positive value, flat regions of one plane and colour that a part lying
         across them separates are then joined when their boxes are at most this far
@@ -296,8 +299,8 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
     if n == 0 or len(stats['a']) == 0:
         return labels
     total = np.arange(n + 1)
-    for _ in range(max_rounds):
-        ok = _mergeable(stats, cfg, moments, chroma)
+    for _ in range(tuning.merge_rounds):
+        ok = _mergeable(stats, cfg, tuning, moments, chroma)
         if not ok.any():
             break
         root = _union(len(moments), stats['a'][ok], stats['b'][ok], stats['count'][ok])
@@ -313,7 +316,8 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
             break
     if bridge_gap_px > 0 and len(stats['a']):
         merged = total.astype(np.int32)[labels]
-        pairs = _bridged(stats, moments, chroma, merged, cfg, max_gap_px=bridge_gap_px)
+        pairs = _bridged(stats, moments, chroma, merged, cfg, tuning,
+                         max_gap_px=bridge_gap_px)
         if len(pairs):
             root = _union(len(moments), pairs[:, 0], pairs[:, 1], np.ones(len(pairs)))
             _, root = np.unique(root, return_inverse=True)
@@ -322,27 +326,29 @@ def merge_regions(labels: np.ndarray, stats: dict, cfg: DepthSegmenterConfig, *,
 
 
 def _bridged(stats: dict, moments: np.ndarray, chroma: np.ndarray, labels: np.ndarray,
-             cfg: DepthSegmenterConfig, *, max_gap_px: float) -> np.ndarray:
+             cfg: DepthSegmenterConfig, t: DepthSegmenterTuning, *, max_gap_px: float
+             ) -> np.ndarray:
     """
     (K, 2) region pairs that one object shows on both sides of a part lying across it.
 
     Two regions are joined when one region lies over both (nearer to the camera along
-    most of each boundary), they are flat, on one plane (each centroid within 2.5
-    ``depth_edge_m`` per metre of range of the other's plane, normals within 10 deg), of
-    one colour (chromaticity within half ``merge_max_chroma``, brightness within 25%)
-    and their bounding boxes at most ``max_gap_px`` apart.
+    most of each boundary), they are flat, on one plane (each centroid within
+    ``t.bridge_plane_factor`` ``depth_edge_m`` per metre of range of the other's plane,
+    normals within ``t.parallel_deg``), of one colour (chromaticity within
+    ``t.bridge_chroma_share`` of ``merge_max_chroma``, brightness within
+    ``t.bridge_grey_ratio``) and their bounding boxes at most ``max_gap_px`` apart.
     """
     a, b = stats['a'], stats['b']
     near = np.maximum(stats['near'], 1.0)
     m = len(moments)
-    enough = stats['near'] >= 3
-    under_b = enough & (stats['hi_near'] / near > 0.5)
-    under_a = enough & (stats['lo_near'] / near > 0.5)
+    enough = stats['near'] >= t.bridge_min_near
+    under_b = enough & (stats['hi_near'] / near > t.bridge_over_share)
+    under_a = enough & (stats['lo_near'] / near > t.bridge_over_share)
     # over[x, o]: region o lies over region x.
     over = np.zeros((m, m), bool)
     over[a[under_b], b[under_b]] = True
     over[b[under_a], a[under_a]] = True
-    planes, flat = _flat_planes(moments, cfg)
+    planes, flat = _flat_planes(moments, cfg, t)
     centre = moments[:, 1:4] / np.maximum(moments[:, :1], 1.0)
     ids = np.flatnonzero(over.any(axis=1) & flat)
     if len(ids) < 2:
@@ -351,15 +357,17 @@ def _bridged(stats: dict, moments: np.ndarray, chroma: np.ndarray, labels: np.nd
     x, y = ids[i], ids[j]
     mean_chroma = chroma[:, 1:4] / np.maximum(chroma[:, :1], 1.0)
     grey = chroma[:, 4] / np.maximum(chroma[:, 0], 1.0)
-    tol = 2.5 * cfg.depth_edge_m * centre[x, 2]
+    tol = t.bridge_plane_factor * cfg.depth_edge_m * centre[x, 2]
     off_xy = np.abs(np.einsum('ij,ij->i', planes[x, :3], centre[y]) + planes[x, 3])
     off_yx = np.abs(np.einsum('ij,ij->i', planes[y, :3], centre[x]) + planes[y, 3])
     ok = ((over[x] & over[y]).any(axis=1)
-          & (np.einsum('ij,ij->i', planes[x, :3], planes[y, :3]) > np.cos(np.deg2rad(10.0)))
+          & (np.einsum('ij,ij->i', planes[x, :3], planes[y, :3])
+             > np.cos(np.deg2rad(t.parallel_deg)))
           & (off_xy < tol) & (off_yx < tol)
           & (np.linalg.norm(mean_chroma[x] - mean_chroma[y], axis=1)
-             < 0.5 * cfg.merge_max_chroma)
-          & (grey[x] < 1.25 * grey[y]) & (grey[y] < 1.25 * grey[x]))
+             < t.bridge_chroma_share * cfg.merge_max_chroma)
+          & (grey[x] < t.bridge_grey_ratio * grey[y])
+          & (grey[y] < t.bridge_grey_ratio * grey[x]))
     if not ok.any():
         return np.zeros((0, 2), int)
     boxes = ndimage.find_objects(labels)
@@ -392,45 +400,48 @@ def _union(m: int, a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> np.ndarr
     return np.array([find(i) for i in range(m)])
 
 
-def _mergeable(stats: dict, cfg: DepthSegmenterConfig, moments: np.ndarray,
-               chroma: np.ndarray) -> np.ndarray:
+def _mergeable(stats: dict, cfg: DepthSegmenterConfig, t: DepthSegmenterTuning,
+               moments: np.ndarray, chroma: np.ndarray) -> np.ndarray:
     """(P,) bool: region pairs of :func:`merge_regions` to merge in this round."""
     a, b = stats['a'], stats['b']
     count = np.maximum(stats['count'], 1.0)
     near = np.maximum(stats['near'], 1.0)
     dot = stats['dot'] / count
-    planes, flat = _flat_planes(moments, cfg)
+    planes, flat = _flat_planes(moments, cfg, t)
     smooth = dot > np.cos(np.deg2rad(cfg.normal_edge_deg))
     faces = dot < np.cos(np.deg2rad(cfg.merge_convex_deg))
-    same = np.einsum('ij,ij->i', planes[a, :3], planes[b, :3]) > np.cos(np.deg2rad(10.0))
+    same = (np.einsum('ij,ij->i', planes[a, :3], planes[b, :3])
+            > np.cos(np.deg2rad(t.parallel_deg)))
     # Only faces that look up at the camera (labels and tape on tops); bin walls and
     # steep faces are left to the crease tests.
-    up = np.abs(planes[:, 2]) > np.cos(np.deg2rad(45.0))
+    up = np.abs(planes[:, 2]) > np.cos(np.deg2rad(t.up_facing_deg))
     planar = (flat[a] & flat[b] & up[a] & up[b] & same
-              & (stats['coplanar'] / count > 0.8))
+              & (stats['coplanar'] / count > t.coplanar_share))
     per = stats['perimeter']
     enclosed = stats['near'] > cfg.merge_enclosed * np.minimum(per[a], per[b])
-    long_enough = (stats['count'] >= cfg.merge_min_boundary_px) & (stats['near'] >= 2)
-    no_step = stats['step'] / near < 0.5
+    long_enough = ((stats['count'] >= cfg.merge_min_boundary_px)
+                   & (stats['near'] >= t.merge_min_near))
+    no_step = stats['step'] / near < t.step_share
     geometric = long_enough & no_step & (
         planar | ((stats['concave'] / count < cfg.merge_max_concave) & (smooth | faces)))
     # One plane without a step across the boundary is one surface whatever its colours
     # (labels, prints, tape): objects side by side at one height leave a gap.
-    printed = long_enough & planar & (stats['step'] / near < 0.2)
+    printed = long_enough & planar & (stats['step'] / near < t.print_step_share)
     ok = (geometric & ((stats['chroma'] / count < cfg.merge_max_chroma) | enclosed)) | printed
     mean_chroma = chroma[:, 1:] / np.maximum(chroma[:, :1], 1.0)
-    ok |= _sandwiched(stats, geometric & ~ok, mean_chroma, cfg.merge_max_chroma)
+    ok |= _sandwiched(stats, geometric & ~ok, mean_chroma, cfg.merge_max_chroma,
+                      outline_share=t.stripe_outline_share)
     return ok
 
 
 def _sandwiched(stats: dict, candidate: np.ndarray, chroma: np.ndarray,
-                max_chroma: float) -> np.ndarray:
+                max_chroma: float, *, outline_share: float) -> np.ndarray:
     """
     (P,) bool: candidate pairs through which a stripe joins two regions of one colour.
 
     A region whose candidate neighbours (geometrically one surface, colour differing)
-    include two of one colour that share most of its outline is a stripe across one
-    object (tape), not an object between two others.
+    include two of one colour that share more than ``outline_share`` of its outline is a
+    stripe across one object (tape), not an object between two others.
     """
     out = np.zeros(len(candidate), bool)
     per = stats['perimeter']
@@ -448,22 +459,23 @@ def _sandwiched(stats: dict, candidate: np.ndarray, chroma: np.ndarray,
                 u, v = other[j], other[k]
                 shared = stats['near'][pairs[j]] + stats['near'][pairs[k]]
                 if (np.linalg.norm(chroma[u] - chroma[v]) < max_chroma
-                        and shared > 0.5 * per[t]):
+                        and shared > outline_share * per[t]):
                     out[pairs[j]] = out[pairs[k]] = True
     return out
 
 
-def boundary_scores(labels: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
+def boundary_scores(labels: np.ndarray, z: np.ndarray, tol: float, *, offset: int
+                    ) -> np.ndarray:
     """
     (max_label + 1,) float64 share of each region's boundary that stands clear.
 
-    A boundary pixel pair stands clear when the neighbour is background or farther from
-    the camera by more than ``tol`` (relative to range).
+    A boundary pixel pair (``offset`` px apart) stands clear when the neighbour is
+    background or farther from the camera by more than ``tol`` (relative to range).
     """
     m = int(labels.max()) + 1
     good = np.zeros(m)
     total = np.zeros(m)
-    for _, ia, ib in _pairs(2):
+    for _, ia, ib in _pairs(offset):
         for p, q in ((ia, ib), (ib, ia)):
             lp = labels[p]
             lq = labels[q]

@@ -40,6 +40,8 @@ by default), all vectorised (OpenCV / numpy, no per-pixel Python):
 8. Full-resolution masks: a pixel is floor when its raw depth and the smoothed depth
    around it both say so; the score is the share of a mask's outline that stands clear
    above its surroundings, damped for small masks.
+
+The fixed constants of these steps are :class:`DepthSegmenterTuning` (``_depth_tuning``).
 """
 from __future__ import annotations
 
@@ -47,11 +49,13 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ._depth_geometry import (bin_footprint, cell_floor_plane, cell_footprint, dot,
-                              fill_invalid, fit_support_plane, plane_height, Planes,
-                              point_planes, rays, refine_floor_plane, smoothed_normals)
+from ._depth_geometry import (bin_footprint, camera_points, cell_floor_plane,
+                              cell_footprint, dot, fill_invalid, fit_support_plane,
+                              plane_height, rays, refine_floor_plane, smoothed_normals,
+                              VectorImage)
 from ._depth_regions import (boundary_scores, grow_labels, merge_regions, moment_planes,
                              pair_statistics, region_moments)
+from ._depth_tuning import DepthSegmenterTuning
 from ..camera import CameraIntrinsics, check_depth
 from ..config import DepthSegmenterConfig
 from ..types import CellGeometry, Segmentation
@@ -65,17 +69,18 @@ class DepthSegmenter:
     ----------
     config : DepthSegmenterConfig
         Thresholds (see the dataclass for units and ranges).
+    tuning : DepthSegmenterTuning
+        Fixed constants of the algorithm (defaults: the tested ones).
 
     """
 
     name = 'depth'
 
-    def __init__(self, config: DepthSegmenterConfig | None = None) -> None:
-        """Keep the config (defaults when None); nothing to load."""
+    def __init__(self, config: DepthSegmenterConfig | None = None, *,
+                 tuning: DepthSegmenterTuning | None = None) -> None:
+        """Keep the config and tuning (defaults when None); nothing to load."""
         self.config = config if config is not None else DepthSegmenterConfig()
-        #: Debug images of the last frame (processing resolution: background, edges,
-        #: labels, height above the floor, seeds, bin footprint), for inspection.
-        self.debug: dict[str, np.ndarray] = {}
+        self.tuning = tuning if tuning is not None else DepthSegmenterTuning()
 
     def segment(self, rgb: np.ndarray, depth: np.ndarray, intrinsics: CameraIntrinsics, *,
                 cell: CellGeometry | None = None) -> Segmentation:
@@ -115,10 +120,10 @@ class DepthSegmenter:
         depth = check_depth(depth)
         if rgb.dtype != np.uint8:
             rgb = np.clip(rgb, 0, 255).astype(np.uint8)
-        cfg = self.config
+        cfg, t = self.config, self.tuning
         shape = depth.shape
         valid_full = np.isfinite(depth)
-        if valid_full.sum() < max(cfg.min_area_px, 50):
+        if valid_full.sum() < max(cfg.min_area_px, t.min_valid_px):
             return Segmentation.empty(shape)
         f = cfg.downsample
         # Processing runs on every f-th pixel; the masks are refined at full resolution.
@@ -131,11 +136,11 @@ class DepthSegmenter:
         area_px = 1.0 / (f * f)
 
         measured = valid
-        z, valid = fill_invalid(depth_s, valid)
+        z, valid = fill_invalid(depth_s, valid, tuning=t)
         z_raw = z
         if cfg.smoothing_px > 0:
-            z = cv2.medianBlur(z, 5 if cfg.smoothing_px >= 2 else 3)
-        points = point_planes(z, ray_x, ray_y)
+            z = cv2.medianBlur(z, 2 * cfg.smoothing_px + 1)
+        points = camera_points(z, ray_x, ray_y)
         normals = smoothed_normals(points, radius=r)
 
         if cell is not None:
@@ -154,9 +159,9 @@ class DepthSegmenter:
             cand &= inside
         below = height[cand & (height < 0)]
         thr = cfg.support_distance_m
-        if len(below) > 100:
-            # 3 sigma, never under 4 mm (quantisation and the plane's own error).
-            thr = float(np.clip(3.0 * np.sqrt(np.mean(below * below)), 0.004, thr))
+        if len(below) > t.floor_noise_points:
+            thr = float(np.clip(t.floor_sigmas * np.sqrt(np.mean(below * below)),
+                                t.floor_min_m, thr))
             floor = valid & (height < thr)
         colour = self._colour_edges(rgb_s)
         background = floor | ~valid
@@ -167,7 +172,8 @@ class DepthSegmenter:
         steps, edges = self._edges(z, points, normals, colour, foreground, r)
         # Narrow gaps between objects of one height vanish in the median filter: a
         # measured pixel well behind the raw depth on both sides is a step too.
-        gaps = _valleys(z_raw, measured, 2.5 * cfg.depth_edge_m) & foreground
+        gaps = _valleys(z_raw, measured, t.valley_factor * cfg.depth_edge_m,
+                        width=t.valley_width_px) & foreground
         steps |= gaps
         edges |= gaps
         # Eroded (4-neighbour cross: a square would cut narrow diagonal parts) so that
@@ -186,71 +192,79 @@ class DepthSegmenter:
         labels = grow_labels(seed_labels, domain, max_distance=cfg.grow_px / f)
         labels = _label_unseeded(labels, foreground & measured, cfg.min_area_px * area_px)
 
-        usable = valid & ~_near(edges, 1) & (labels > 0)
+        usable = valid & ~_near(edges, t.edge_clearance_px) & (labels > 0)
         moments = region_moments(labels, points, usable)
-        planes, _ = moment_planes(moments)
-        stats = pair_statistics(labels, steps, points, normals, rgb_s, offset=2 * r + 2,
-                                planes=planes, plane_tol=2.0 * cfg.depth_edge_m)
-        labels = merge_regions(labels, stats, cfg, moments=moments,
+        region_planes, _ = moment_planes(moments, min_px=t.plane_min_px)
+        # One side of a boundary is nearer when it is by the depth-edge threshold.
+        stats = pair_statistics(
+            labels, steps, points, normals, rgb_s,
+            offset=t.far_pair_radii * r + t.far_pair_margin_px, near_offset=t.near_pair_px,
+            region_planes=region_planes, plane_tol=t.coplanar_factor * cfg.depth_edge_m,
+            step_tol=cfg.depth_edge_m, concave_min=t.concave_min)
+        labels = merge_regions(labels, stats, cfg, tuning=t, moments=moments,
                                chroma=_region_chroma(labels, rgb_s, usable),
                                bridge_gap_px=cfg.bridge_max_gap_px / f)
         # Depth-less runs (stereo shadow, edge dropouts) go to the side of their colour.
-        labels = _assign_unmeasured(labels, measured, rgb_s, inside, max_run=16 // f)
-        clear = boundary_scores(labels, z, cfg.depth_edge_m)
-        self.debug = {'background': background, 'edges': edges, 'labels': labels,
-                      'height': height, 'seeds': seed_labels, 'inside': inside}
+        labels = _assign_unmeasured(labels, measured, rgb_s, inside,
+                                    max_run=t.shadow_max_run_px // f)
+        clear = boundary_scores(labels, z, cfg.depth_edge_m, offset=t.near_pair_px)
 
         # Back to full resolution: nearest label, then the full-resolution floor removed.
         full = np.repeat(np.repeat(labels, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         rx, ry = rays(shape, intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
-        # A pixel is floor when its raw depth and the smoothed depth around it (3x3 min
+        # A pixel is floor when its raw depth and the smoothed depth around it (a minimum
         # at the processing resolution) both say so: raw noise alone would punch holes in
         # thin parts.
-        low = cv2.erode(height, np.ones((3, 3), np.uint8)) < thr
+        window = np.ones((t.floor_window_px, t.floor_window_px), np.uint8)
+        low = cv2.erode(height, window) < thr
         low = np.repeat(np.repeat(low, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         with np.errstate(invalid='ignore'):
             full[(plane_height(plane, depth, rx, ry) < thr) & low] = 0
-        return self._to_segmentation(full, clear, cfg)
+        return self._to_segmentation(full, clear)
 
     # -- steps ------------------------------------------------------------------------
-    def _cell_bin(self, cell: CellGeometry, z: np.ndarray, points: Planes, normals: Planes,
-                  valid: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    def _cell_bin(self, cell: CellGeometry, z: np.ndarray, points: VectorImage,
+                  normals: VectorImage, valid: np.ndarray, ray_x: np.ndarray,
+                  ray_y: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Floor plane and footprint (or None) from the calibrated cell, refined on the data."""
-        cfg = self.config
+        cfg, t = self.config, self.tuning
         b = cell.bin
         prior = cell_floor_plane(cell.camera_to_base, np.asarray(b.center_xyz))
         footprint = cell_footprint(points, normals, valid, cell.camera_to_base,
                                    np.asarray(b.center_xyz), float(b.yaw_deg),
-                                   np.asarray(b.inner_size), margin=cfg.wall_margin_m)
+                                   np.asarray(b.inner_size), margin=cfg.wall_margin_m,
+                                   tuning=t)
         # Only the floor inside the walls: the table around the bin lies just below it.
-        near = valid & footprint & (np.abs(plane_height(prior, z, ray_x, ray_y)) < 0.015)
-        near[1::2] = False
-        near[:, 1::2] = False
+        band = np.abs(plane_height(prior, z, ray_x, ray_y)) < t.floor_search_m
+        grid = np.zeros_like(valid)
+        grid[::t.floor_fit_stride, ::t.floor_fit_stride] = True
+        near = valid & footprint & band & grid
         cloud = np.stack([p[near] for p in points], axis=1)
-        plane = refine_floor_plane(prior, cloud)
+        plane = refine_floor_plane(prior, cloud, tuning=t)
         inside = footprint if cfg.wall_margin_m > 0 else None
         return plane, inside
 
-    def _estimated_bin(self, z: np.ndarray, points: Planes, normals: Planes,
+    def _estimated_bin(self, z: np.ndarray, points: VectorImage, normals: VectorImage,
                        valid: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray, r: int):
         """Floor plane, height, floor mask and footprint estimated from the frame alone."""
-        cfg = self.config
+        cfg, t = self.config, self.tuning
         # The bin is under the camera: its floor is the large plane of the central part of
         # the image with nothing below it that does not reach the image border (the table
         # outside the bin does). RANSAC keeps a wide inlier band against far-range noise.
-        step = max(1, 4 // cfg.downsample)
+        step = max(1, t.ransac_stride_px // cfg.downsample)
         h, w = z.shape
-        win = (slice(int(0.2 * h), int(0.8 * h), step), slice(int(0.2 * w), int(0.8 * w), step))
+        lo, hi = t.ransac_window
+        win = (slice(int(lo * h), int(hi * h), step), slice(int(lo * w), int(hi * w), step))
         band = np.zeros((h, w), bool)
-        bh, bw = max(1, h // 25), max(1, w // 25)
+        bh, bw = max(1, h // t.border_band_parts), max(1, w // t.border_band_parts)
         band[:bh] = band[-bh:] = True
         band[:, :bw] = band[:, -bw:] = True
         band &= valid
         cloud = np.stack([p[win][valid[win]] for p in points], axis=1)
-        border = np.stack([p[band][::7] for p in points], axis=1)
-        plane = fit_support_plane(cloud, threshold=max(cfg.support_distance_m, 0.008),
-                                  border=border)
+        border = np.stack([p[band][::t.border_stride] for p in points], axis=1)
+        plane = fit_support_plane(
+            cloud, threshold=max(cfg.support_distance_m, t.ransac_min_threshold_m),
+            border=border, tuning=t)
         if plane is None:
             return None
         height = plane_height(plane, z, ray_x, ray_y)
@@ -260,11 +274,15 @@ class DepthSegmenter:
             # The footprint is spanned by the floor and the foot of the walls (steep surfaces
             # next to the floor), so that a floor hidden by objects along a wall still
             # reaches that wall.
-            base = _inner_floor(floor & (height > -0.5 * cfg.support_distance_m))
+            low_floor = height > -t.inner_floor_below * cfg.support_distance_m
+            base = _inner_floor(floor & low_floor, min_share=t.inner_floor_min_share)
             up = sum(np.float32(c) * nc for c, nc in zip(plane[:3], normals))
-            walls = valid & (np.abs(up) < 0.3) & (height > 0.01) & (height < 0.12)
-            inside = bin_footprint(points, base | (walls & _near(base, 3 * r)), plane,
-                                   margin=cfg.wall_margin_m)
+            foot_lo, foot_hi = t.wall_foot_m
+            walls = (valid & (np.abs(up) < t.steep_max_up) & (height > foot_lo)
+                     & (height < foot_hi))
+            foot = walls & _near(base, t.wall_foot_reach * r)
+            inside = bin_footprint(points, base | foot, plane, margin=cfg.wall_margin_m,
+                                   tuning=t)
         return plane, height, floor, inside
 
     def _colour_edges(self, rgb: np.ndarray) -> np.ndarray:
@@ -284,17 +302,18 @@ class DepthSegmenter:
         ridge = np.where(gx2 >= gy2,
                          (grad2 >= _shift(grad2, -1, 1)) & (grad2 >= _shift(grad2, 1, 1)),
                          (grad2 >= _shift(grad2, -1, 0)) & (grad2 >= _shift(grad2, 1, 0)))
-        return ridge & (grad2 > (cfg.color_edge * 8.0 * 255.0) ** 2)
+        return ridge & (grad2 > (cfg.color_edge * self.tuning.colour_sobel_gain * 255.0) ** 2)
 
-    def _edges(self, z: np.ndarray, points: Planes, normals: Planes, colour: np.ndarray,
-               foreground: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    def _edges(self, z: np.ndarray, points: VectorImage, normals: VectorImage,
+               colour: np.ndarray, foreground: np.ndarray, r: int
+               ) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) bool depth steps (along the normal), and all edges (steps, creases, colour)."""
-        cfg = self.config
+        cfg, t = self.config, self.tuning
         tol = cfg.depth_edge_m * z
         steps = np.zeros(z.shape, bool)
         # The normals next to a step are smeared by the box filter, so each side's plane
-        # is taken from r + 1 px away; a step is off both planes, a steep face on neither.
-        far = r + 1
+        # is taken from farther away; a step is off both planes, a steep face on neither.
+        far = r + t.step_side_px
         for axis in (0, 1):
             d = [_shift(p, 1, axis) - p for p in points]
             na = [_shift(n, -far, axis) for n in normals]
@@ -305,15 +324,15 @@ class DepthSegmenter:
             step = (np.minimum(np.abs(dot(d, na)), np.abs(dot(d, nb))) > tol) & (dz > tol)
             # A clear jump in range between steady neighbours is a step whatever the
             # normals say: across a narrow part (a ring on a box) they are all smeared.
-            step |= (dz > 2.5 * tol) & (
-                dz > 1.5 * np.maximum(_shift(dz, -1, axis), _shift(dz, 1, axis)))
+            steady = np.maximum(_shift(dz, -1, axis), _shift(dz, 1, axis))
+            step |= (dz > t.jump_factor * tol) & (dz > t.jump_neighbours * steady)
             steps |= step | _shift(step, -1, axis)
         edges = steps.copy()
         # A crease is a normal change that does not grow with the spacing of the test:
         # sharp (faces meeting), unlike the smooth turn of a cylinder or sphere.
         thr = np.float32(np.deg2rad(cfg.normal_edge_deg))
         # Normals within the filter's reach of a step are meaningless.
-        smeared = _near(steps, 3 * r + 1)
+        smeared = _near(steps, t.smear_radii * r + 1)
         for axis in (0, 1):
             # Cosines of the angles, so that only the few candidates need an arccos.
             near = _cos_across(normals, axis, r)
@@ -323,17 +342,18 @@ class DepthSegmenter:
             crease &= (near <= _shift(near, -1, axis)) & (near <= _shift(near, 1, axis))
             idx = np.flatnonzero(crease)
             if len(idx):
-                wide = _cos_across(normals, axis, 2 * r).ravel()[idx]
+                wide = _cos_across(normals, axis, t.crease_wide_factor * r).ravel()[idx]
                 a_near = np.arccos(np.clip(near.ravel()[idx], -1.0, 1.0))
                 a_wide = np.arccos(np.clip(wide, -1.0, 1.0))
-                crease.ravel()[idx] = (a_wide < 1.5 * a_near) | (a_near > 2.5 * thr)
+                crease.ravel()[idx] = ((a_wide < t.crease_max_growth * a_near)
+                                       | (a_near > t.crease_sharp_factor * thr))
             edges |= crease
         edges |= colour
         return steps, edges & foreground
 
-    def _to_segmentation(self, labels: np.ndarray, clear: np.ndarray,
-                         cfg: DepthSegmenterConfig) -> Segmentation:
+    def _to_segmentation(self, labels: np.ndarray, clear: np.ndarray) -> Segmentation:
         """Masks of the labels large enough, scored and sorted best first."""
+        cfg, t = self.config, self.tuning
         n = int(labels.max())
         if n == 0:
             return Segmentation.empty(labels.shape)
@@ -344,8 +364,9 @@ class DepthSegmenter:
         if not ids:
             return Segmentation.empty(labels.shape)
         ids = np.asarray(ids)
-        size = 1.0 - np.exp(-area[ids] / (4.0 * cfg.min_area_px))
-        scores = np.clip((0.2 + 0.8 * clear[ids]) * size, 0.0, 1.0)
+        size = 1.0 - np.exp(-area[ids] / (t.score_area_factor * cfg.min_area_px))
+        outline = t.score_base + (1.0 - t.score_base) * clear[ids]
+        scores = np.clip(outline * size, 0.0, 1.0)
         order = np.argsort(-scores, kind='stable')
         masks = np.zeros((len(ids), *labels.shape), bool)
         boxes = np.zeros((len(ids), 4), np.float32)
@@ -455,8 +476,7 @@ def _runs(mask: np.ndarray, max_run: int) -> tuple[np.ndarray, np.ndarray, np.nd
     return row[ok], start[ok], stop[ok]
 
 
-def _valleys(z: np.ndarray, measured: np.ndarray, tol: float, *, width: int = 2
-             ) -> np.ndarray:
+def _valleys(z: np.ndarray, measured: np.ndarray, tol: float, *, width: int) -> np.ndarray:
     """
     (H, W) bool: measured pixels of narrow valleys (gaps) in the raw depth ``z``.
 
@@ -472,16 +492,17 @@ def _valleys(z: np.ndarray, measured: np.ndarray, tol: float, *, width: int = 2
     return out & measured
 
 
-def _cos_across(normals: Planes, axis: int, s: int) -> np.ndarray:
+def _cos_across(normals: VectorImage, axis: int, s: int) -> np.ndarray:
     """(H, W) cosine of the angle between the normals ``s`` px before and after each pixel."""
     return dot([_shift(n, -s, axis) for n in normals], [_shift(n, s, axis) for n in normals])
 
 
-def _inner_floor(mask: np.ndarray) -> np.ndarray:
+def _inner_floor(mask: np.ndarray, *, min_share: float) -> np.ndarray:
     """
     Keep the large parts of ``mask`` that do not touch the image border.
 
-    The bin floor stays, the table outside the walls (and its speckles) goes.
+    The bin floor stays, the table outside the walls (and its speckles, parts under
+    ``min_share`` of the largest) goes.
     """
     n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
     if n <= 1:
@@ -494,7 +515,7 @@ def _inner_floor(mask: np.ndarray) -> np.ndarray:
         return mask
     # Speckles of the table that pass the height test do not touch the border either.
     size = np.bincount(lab.ravel(), minlength=n)
-    keep = ~touch & (size >= 0.1 * size[~touch].max())
+    keep = ~touch & (size >= min_share * size[~touch].max())
     return keep[lab]
 
 

@@ -62,7 +62,7 @@ class WeightsError(ValueError):
 
 # -- input encoding --------------------------------------------------------------------
 
-def depth_to_image(depth: np.ndarray) -> np.ndarray:
+def depth_intensity(depth: np.ndarray) -> np.ndarray:
     """
     Render depth as a normalised intensity image, near = bright.
 
@@ -125,7 +125,7 @@ def encode_input(rgb: np.ndarray | None, depth: np.ndarray | None,
     if input in ('depth', 'rgbd'):
         if depth is None:
             raise ValueError(f'input {input!r} needs a depth image')
-        d = depth_to_image(depth)
+        d = depth_intensity(depth)
         if planes and d.shape != planes[0].shape:
             raise ValueError(f'depth has shape {d.shape}, rgb {planes[0].shape}')
         planes.extend([d] * (3 if input == 'depth' else 1))

@@ -17,9 +17,7 @@ takes); ``OUT.ckpt`` beside it adds the optimizer and the position in the schedu
 from __future__ import annotations
 
 import argparse
-import contextlib
 from dataclasses import dataclass, field
-import io
 import logging
 import math
 from pathlib import Path
@@ -31,6 +29,7 @@ import numpy as np
 
 from .dataset import CocoInstanceDataset, collate
 from ..checkpoint import load_torch_file
+from ..evaluation import metrics
 from ..segmentation import maskrcnn as mr
 
 log = logging.getLogger(__name__)
@@ -170,36 +169,23 @@ def _merge_rows(t: Any, classes: int, per_class: int) -> Any:
 def evaluate_ap(model: Any, dataset: CocoInstanceDataset, *, arch: str, input: str,  # noqa: A002
                 device: Any) -> dict:
     """
-    Mask AP of ``model`` on ``dataset`` (pycocotools, one merged category).
+    Mask AP of ``model`` on ``dataset`` (``metrics.coco_ap``, no area rule).
 
     Returns ``{'AP': AP@[.5:.95], 'AP50': ..., 'AP75': ...}``; 0 where nothing was
-    detected.
+    detected or the dataset has no annotations.
     """
-    from pycocotools import mask as mask_utils
-    from pycocotools.cocoeval import COCOeval
     predictor = mr.MaskRCNNPredictor(model, arch=arch, input=input, device=device,
                                      half=False, score_threshold=0.05,
                                      detections_per_image=100, min_mask_area_px=1)
-    results = []
+    detections = []
     for i in range(len(dataset)):
         rgb, depth, _ = dataset.load(i)
         seg = predictor.predict_image(mr.encode_input(rgb, depth, input))
-        for mask, score in zip(seg.masks, seg.scores):
-            rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
-            rle['counts'] = rle['counts'].decode('ascii')
-            results.append({'image_id': int(dataset.image_ids[i]), 'category_id': 1,
-                            'segmentation': rle, 'score': float(score)})
+        detections += metrics.detection_records(seg.masks, seg.scores, dataset.image_ids[i])
     model.train()
-    if not results:
-        return {'AP': 0.0, 'AP50': 0.0, 'AP75': 0.0}
-    with contextlib.redirect_stdout(io.StringIO()):
-        dt = dataset.coco.loadRes(results)
-        ev = COCOeval(dataset.coco, dt, iouType='segm')
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-    ap, ap50, ap75 = (max(float(v), 0.0) for v in ev.stats[:3])
-    return {'AP': ap, 'AP50': ap50, 'AP75': ap75}
+    truth = dataset.coco.dataset
+    ap = metrics.coco_ap(truth['images'], truth['annotations'], detections, min_area_px=0)
+    return {k: ap[k] or 0.0 for k in ('AP', 'AP50', 'AP75')}
 
 
 def train(data: str | Path, *, arch: str, input: str, out: str | Path,  # noqa: A002

@@ -1,0 +1,357 @@
+"""
+The per-object steps of the grasp computation (second paper, II-A) and their variants.
+
+For each object mask, :class:`~grasp_perception.pipeline.GraspPipeline` crops the
+object (:class:`ObjectCrop`), then for each grasp attempt (:class:`GraspPixels`)
+finds the surface points (:func:`surface_points`), fits the normal
+(:func:`fit_normal`), builds the pose (:func:`.pose.pose_on_plane`), applies the
+filters (:func:`.filters.first_failed_filter`) and the ranking height.
+
+The steps that have variants are chosen by name from the registries below, by the
+config (``grasp.grasp_point``, ``grasp.normal_method``, ``ranking.height``);
+``GraspPipeline(steps=GraspSteps(...))`` takes any functions with the same
+signatures, as ``segmenter=`` takes any segmenter.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+
+from .grasp_point import (clearest_pixel, edge_clearance, fallback_grasp_pixels,
+                          fill_small_holes, mask_centroid, skeleton_grasp_point)
+from .order_statistics import median
+from .orientation import find_hole_pair
+from .surface_normal import k_nearest, lstsq_plane, PlaneFit, theil_sen_plane, voxel_downsample
+from ..camera import backproject_depth, CameraIntrinsics, RigidTransform
+from ..config import GraspConfig, PipelineConfig, RankingConfig
+from ..types import RejectReason
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectCrop:
+    """
+    One object's mask bounding box, with a 1 px border for the distance transforms.
+
+    Full-frame operations per object dominated the cost, so the steps work in the
+    crop: pixels are crop coordinates, :meth:`to_frame` gives the frame's.
+    """
+
+    mask: np.ndarray                    # (H, W) bool, full frame
+    box: tuple[int, int, int, int]      # (x0, y0, x1, y1) of the crop in the frame
+    crop_mask: np.ndarray               # (h, w) bool
+    crop_depth: np.ndarray              # (h, w) metres, NaN invalid
+    crop_intrinsics: CameraIntrinsics   # the frame's, shifted to the crop
+
+    @classmethod
+    def cut(cls, mask: np.ndarray, depth: np.ndarray,
+            intrinsics: CameraIntrinsics) -> ObjectCrop | None:
+        """Crop a full-frame bool ``mask`` and its ``depth``; None for an empty mask."""
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        if w == 0 or h == 0:
+            return None
+        x0, y0 = max(x - 1, 0), max(y - 1, 0)
+        x1, y1 = min(x + w + 1, mask.shape[1]), min(y + h + 1, mask.shape[0])
+        crop_intrinsics = CameraIntrinsics(fx=intrinsics.fx, fy=intrinsics.fy,
+                                           cx=intrinsics.cx - x0, cy=intrinsics.cy - y0,
+                                           width=x1 - x0, height=y1 - y0)
+        return cls(mask, (x0, y0, x1, y1), mask[y0:y1, x0:x1], depth[y0:y1, x0:x1],
+                   crop_intrinsics)
+
+    def to_frame(self, pixel: np.ndarray) -> np.ndarray:
+        """Return crop pixel ``(u, v)`` in frame coordinates."""
+        return pixel + np.array(self.box[:2], dtype=np.float64)
+
+    @cached_property
+    def valid(self) -> np.ndarray:
+        """(h, w) bool: mask pixels with depth."""
+        return self.crop_mask & np.isfinite(self.crop_depth)
+
+    @cached_property
+    def area(self) -> int:
+        """Return the number of mask pixels."""
+        return int(np.count_nonzero(self.crop_mask))
+
+    @cached_property
+    def n_valid(self) -> int:
+        """Return the number of mask pixels with depth."""
+        return int(np.count_nonzero(self.valid))
+
+    @cached_property
+    def centroid(self) -> np.ndarray:
+        """Return the mask's moment centroid ``(u, v)``."""
+        return mask_centroid(self.crop_mask)
+
+    @cached_property
+    def range_m(self) -> float:
+        """Median depth of the object (m); needs valid depth."""
+        # The median of a large object needs no more than ~2000 samples.
+        return median(self.crop_depth[self.valid][::max(1, self.n_valid // 2000)])
+
+    def depth_at(self, pixel: np.ndarray) -> float:
+        """Return the depth at ``pixel`` (m), or the object's median depth where it has none."""
+        u, v = int(round(pixel[0])), int(round(pixel[1]))
+        return float(self.crop_depth[v, u]) if self.valid[v, u] else self.range_m
+
+    def cup_radius_px(self, cup_radius_m: float, depth_m: float | None = None) -> float:
+        """Return the cup radius in pixels at ``depth_m`` (default: the median depth)."""
+        return cup_radius_m * self.crop_intrinsics.fx / (
+            self.range_m if depth_m is None else depth_m)
+
+
+@dataclass(frozen=True, eq=False)
+class GraspAttempt:
+    """
+    One grasp pixel to try on an object, and why it is tried.
+
+    ``reason``: 'hole_pair', the ``grasp.grasp_point`` method ('skeleton',
+    'centroid'), 'widest_spot' or 'fallback'; ``axis_2d``: image direction of the
+    grasp frame's +X (None: the mask's major axis); ``edge_margin_px``: clearance
+    beyond the cup radius the pixel needs from the mask edge; ``index``: 0 for the
+    first attempt, then the retries'.
+    """
+
+    pixel: np.ndarray               # (2,) float64 (u, v), crop coordinates
+    reason: str
+    axis_2d: np.ndarray | None
+    edge_margin_px: float
+    index: int = 0
+
+
+# (obj: ObjectCrop, *, region, min_clearance_px) -> (2,) crop pixel, or None.
+GraspPixelMethod = Callable[..., 'np.ndarray | None']
+
+
+def skeleton_pixel(obj: ObjectCrop, *, region: np.ndarray,
+                   min_clearance_px: float) -> np.ndarray | None:
+    """Return the mask centroid projected onto the skeleton of ``region`` (second paper)."""
+    return skeleton_grasp_point(obj.crop_mask, valid=region, min_clearance_px=min_clearance_px,
+                                centroid=obj.centroid)
+
+
+def centroid_pixel(obj: ObjectCrop, *, region: np.ndarray,
+                   min_clearance_px: float) -> np.ndarray | None:
+    """Return the raw mask centroid (the baseline)."""
+    return obj.centroid
+
+
+GRASP_PIXEL_METHODS: dict[str, GraspPixelMethod] = {'skeleton': skeleton_pixel,
+                                                    'centroid': centroid_pixel}
+
+
+class GraspPixels:
+    """
+    The grasp pixels of one object: the first, and the retries its rejection allows.
+
+    Retries (up to ``grasp.max_attempts`` - 1, tried in order until one is
+    accepted) follow only the first attempt's rejection: too near the mask edge,
+    one retry at the mask's widest spot; seal or tilt, further interior points.
+    """
+
+    def __init__(self, obj: ObjectCrop, config: PipelineConfig,
+                 grasp_pixel: GraspPixelMethod) -> None:
+        self.obj, self.grasp, self._grasp_pixel = obj, config.grasp, grasp_pixel
+        self.cup_px = obj.cup_radius_px(config.suction.cup_radius_m)
+        self.edge_px = self.grasp.min_edge_distance_px or self.cup_px
+        self.min_clearance_px = self.edge_px + self.grasp.edge_margin_px
+
+    @cached_property
+    def region(self) -> np.ndarray:
+        """Where grasp pixels are sought: mask pixels with depth, small dropouts filled."""
+        obj = self.obj
+        if obj.n_valid == obj.area:
+            return obj.valid
+        # Pinhole dropouts inside the mask are not edges: filling holes smaller than
+        # the cup keeps the skeleton from being pushed towards the boundary.
+        filled = fill_small_holes(obj.valid, max_area_px=int(np.pi * self.cup_px ** 2))
+        return filled & obj.crop_mask
+
+    def first(self) -> GraspAttempt | None:
+        """Return the first attempt: between two holes (first paper), else the method's pixel."""
+        obj, g = self.obj, self.grasp
+        holes = find_hole_pair(obj.crop_mask, min_hole_area_px=g.hole_min_area_px,
+                               min_circularity=g.hole_min_circularity,
+                               min_size_ratio=g.hole_min_size_ratio) if g.use_holes else None
+        if holes is not None:
+            pixel = holes.grasp_pixel
+            if obj.valid[int(round(pixel[1])), int(round(pixel[0]))]:
+                return GraspAttempt(pixel, 'hole_pair', holes.axis, g.edge_margin_px)
+        pixel = self._grasp_pixel(obj, region=self.region,
+                                  min_clearance_px=self.min_clearance_px)
+        if pixel is None:
+            return None
+        return GraspAttempt(np.asarray(pixel, dtype=np.float64), g.grasp_point, None,
+                            g.edge_margin_px)
+
+    def retries(self, first: GraspAttempt, reason: RejectReason) -> Iterator[GraspAttempt]:
+        """Yield the attempts after ``first`` was rejected for ``reason``."""
+        if self.grasp.max_attempts < 2:
+            return
+        if reason is RejectReason.NEAR_EDGE:
+            yield from self._widest_spot(first)
+        elif reason in (RejectReason.SEAL, RejectReason.TILT):
+            yield from self._fallbacks(first)
+
+    def _widest_spot(self, first: GraspAttempt) -> Iterator[GraspAttempt]:
+        # The skeleton point of a thin part (a ring, a bracket's arm) may sit where
+        # it narrows, or where depth dropouts pulled the skeleton off the mask's
+        # middle: the cup may still fit where the part is widest. The widest spot
+        # of a mask that bled over a few pixels is where it bled, hence a wider
+        # margin. No disc wider than the mask's area fits (most small fragments).
+        obj, margin = self.obj, self.grasp.widest_edge_margin_px
+        if np.sqrt(obj.area / np.pi) < self.edge_px + margin:
+            return
+        widest = clearest_pixel(obj.crop_mask, valid=obj.valid, centroid=obj.centroid)
+        if widest is not None and widest[1] >= edge_clearance(obj.crop_mask, first.pixel) + 0.5:
+            yield GraspAttempt(widest[0], 'widest_spot', first.axis_2d, margin, index=1)
+
+    def _fallbacks(self, first: GraspAttempt) -> Iterator[GraspAttempt]:
+        # A cup that does not seal or is too tilted at the first point (a crease, a
+        # step between merged objects, a curved side) may fit elsewhere on the
+        # object: other interior points, nearest the centroid first.
+        others = fallback_grasp_pixels(self.region, centroid=self.obj.centroid, tried=first.pixel,
+                                       min_clearance_px=self.min_clearance_px,
+                                       spacing_px=2.0 * self.cup_px,
+                                       count=self.grasp.max_attempts - 1)
+        for index, pixel in enumerate(others, start=1):
+            yield GraspAttempt(pixel, 'fallback', first.axis_2d, self.grasp.edge_margin_px,
+                               index)
+
+
+def surface_points(obj: ObjectCrop, pixel: np.ndarray, query: np.ndarray, *, k: int,
+                   voxel_size_m: float, cup_radius_m: float) -> np.ndarray:
+    """
+    Return the ``k`` voxels of the object nearest to ``query``, nearest first.
+
+    Only the object's points near ``pixel`` (crop coordinates; ``query`` is its
+    point, camera frame) are back-projected: the window grows until it holds 2 K
+    voxels, or a window of half that size is returned when it provably holds the
+    same K nearest (usually, at a quarter of the pixels). The voxels are
+    ``voxel_size_m`` cubes' centroids.
+    """
+    valid, depth, intrinsics = obj.valid, obj.crop_depth, obj.crop_intrinsics
+    z = obj.range_m
+    # Radius (m) of a disc holding K voxels, doubled for margin.
+    radius = 2.0 * max(voxel_size_m, 0.001) * np.sqrt(k / np.pi) + cup_radius_m
+    h, w = valid.shape
+
+    def voxels(half: int) -> tuple[np.ndarray, int, int, int, int]:
+        u0, u1 = max(int(pixel[0]) - half, 0), min(int(pixel[0]) + half + 1, w)
+        v0, v1 = max(int(pixel[1]) - half, 0), min(int(pixel[1]) + half + 1, h)
+        pts, _ = backproject_depth(depth, intrinsics, valid, window=(u0, v0, u1, v1))
+        return voxel_downsample(pts, voxel_size=voxel_size_m), u0, v0, u1, v1
+
+    pts, u0, v0, u1, v1 = voxels(int(np.ceil(0.5 * radius * intrinsics.fx / z)) + 1)
+    if len(pts) >= k:
+        # Every point of a voxel lies within sqrt(3) voxel of its centroid, so if
+        # all pixels whose points lie within r = (K-th nearest centroid distance +
+        # sqrt(3) voxel) of the query are inside this window, the voxels that near
+        # are complete here and in any larger window: the same K nearest. A point p
+        # with |p - q| <= r projects within f r |(q_z, q_x)| / ((q_z - r) q_z)
+        # pixels of q's pixel (in u; v alike).
+        diff = pts - query
+        d2 = np.einsum('ij,ij->i', diff, diff)
+        r = np.sqrt(np.partition(d2, k - 1)[k - 1]) + np.sqrt(3) * voxel_size_m
+        qx, qy, qz = query.tolist()
+        if qz > r:
+            reach = r / ((qz - r) * qz)
+            du = intrinsics.fx * reach * np.hypot(qz, qx) + 1.0  # +1 px: rounding
+            dv = intrinsics.fy * reach * np.hypot(qz, qy) + 1.0
+            # A side clipped to the crop has nothing of the object beyond it.
+            if ((u0 == 0 or u0 <= pixel[0] - du) and (u1 == w or pixel[0] + du < u1)
+                    and (v0 == 0 or v0 <= pixel[1] - dv) and (v1 == h or pixel[1] + dv < v1)):
+                return k_nearest(pts, query, k=k)
+    while True:
+        pts, u0, v0, u1, v1 = voxels(int(np.ceil(radius * intrinsics.fx / z)) + 1)
+        if len(pts) >= 2 * k or (u0 == 0 and v0 == 0 and u1 == w and v1 == h):
+            return k_nearest(pts, query, k=k)
+        radius *= 2.0
+
+
+# (points, *, config: GraspConfig, rng) -> PlaneFit; ValueError when degenerate.
+PlaneFitMethod = Callable[..., PlaneFit]
+
+
+def theil_sen_fit(points: np.ndarray, *, config: GraspConfig,
+                  rng: np.random.Generator) -> PlaneFit:
+    """Robust Theil-Sen plane, refined by least squares on its inliers if configured."""
+    return theil_sen_plane(points, n_subsets=config.theil_sen_subsets,
+                           refine=config.theil_sen_refine, rng=rng)
+
+
+def lstsq_fit(points: np.ndarray, *, config: GraspConfig,
+              rng: np.random.Generator) -> PlaneFit:
+    """Plain least-squares plane (the baseline)."""
+    return lstsq_plane(points)
+
+
+PLANE_FITS: dict[str, PlaneFitMethod] = {'theil_sen': theil_sen_fit, 'lstsq': lstsq_fit}
+
+
+def fit_normal(nearest: np.ndarray, *, plane_fit: PlaneFitMethod, config: GraspConfig,
+               tolerance_m: float, rng: np.random.Generator) -> PlaneFit:
+    """
+    Plane of the surface at the grasp point from its K nearest voxels (nearest first).
+
+    With ``config.refine_on_surface`` a first fit of the ``config.knn_k_local``
+    nearest finds the local surface; the voxels within ``tolerance_m`` of it (not
+    over a crease onto another face) give the final, less noisy fit when they
+    are more. Otherwise one fit of all of them. Raises ValueError when degenerate.
+    """
+    if not config.refine_on_surface:
+        return plane_fit(nearest, config=config, rng=rng)
+    plane = plane_fit(nearest[:config.knn_k_local], config=config, rng=rng)
+    on_surface = nearest[np.abs(plane.signed_distance(nearest)) <= tolerance_m]
+    if len(on_surface) > config.knn_k_local:
+        plane = plane_fit(on_surface, config=config, rng=rng)
+    return plane
+
+
+# (obj: ObjectCrop, position_base, *, camera_to_base, config: RankingConfig) -> metres.
+RankHeightMethod = Callable[..., float]
+
+
+def object_top_height(obj: ObjectCrop, position_base: np.ndarray, *,
+                      camera_to_base: RigidTransform, config: RankingConfig) -> float:
+    """Return the object's top: a percentile of its points' heights (base frame, m)."""
+    vv, uu = np.nonzero(obj.valid)
+    if len(uu) > 4000:  # a regular subsample gives the same percentile
+        keep = slice(None, None, len(uu) // 4000 + 1)
+        vv, uu = vv[keep], uu[keep]
+    points = obj.crop_intrinsics.backproject(uu, vv, obj.crop_depth[vv, uu])
+    return float(np.percentile(camera_to_base.apply(points)[:, 2], config.top_percentile))
+
+
+def grasp_point_height(obj: ObjectCrop, position_base: np.ndarray, *,
+                       camera_to_base: RigidTransform, config: RankingConfig) -> float:
+    """Return the grasp point's height (base frame, m)."""
+    return float(position_base[2])
+
+
+RANK_HEIGHTS: dict[str, RankHeightMethod] = {'object_top': object_top_height,
+                                             'grasp_point': grasp_point_height}
+
+
+@dataclass(frozen=True)
+class GraspSteps:
+    """
+    The step functions that have variants (signatures: the registries' type aliases).
+
+    ``grasp_pixel``: the first grasp pixel of an object without a hole pair;
+    ``plane_fit``: one plane fit of :func:`fit_normal`; ``rank_height``: the
+    ranking height of an accepted grasp.
+    """
+
+    grasp_pixel: GraspPixelMethod
+    plane_fit: PlaneFitMethod
+    rank_height: RankHeightMethod
+
+    @classmethod
+    def from_config(cls, config: PipelineConfig) -> GraspSteps:
+        """Pick the steps the config names."""
+        return cls(grasp_pixel=GRASP_PIXEL_METHODS[config.grasp.grasp_point],
+                   plane_fit=PLANE_FITS[config.grasp.normal_method],
+                   rank_height=RANK_HEIGHTS[config.ranking.height])
