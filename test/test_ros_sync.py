@@ -32,7 +32,8 @@ def test_slot_wakes_a_waiting_consumer_and_closes():
 
 def test_shared_results_compute_once_and_wake_waiters():
     results = SharedResults()
-    assert results.begin(1) and not results.begin(1)  # second caller shares
+    assert results.begin(1, 'frame 1') and not results.begin(1)  # second caller shares
+    assert results.running() == {1: 'frame 1'}
     got = []
     waiter = threading.Thread(target=lambda: got.append(results.wait(1, timeout=5)))
     waiter.start()
@@ -41,7 +42,8 @@ def test_shared_results_compute_once_and_wake_waiters():
     assert got == ['one'] and results.latest() == (1, 'one')
     assert not results.begin(0)  # an older frame than a finished one: superseded
     assert results.wait(0, timeout=0) == 'one'
-    assert results.wait(2, timeout=0) is None  # nobody computes 2
+    assert results.running() == {}
+    assert results.wait(2, timeout=0.05) is None  # not done (yet)
     assert results.begin(2)
 
 

@@ -391,7 +391,7 @@ class GraspPerceptionNode(Node):
 
         None when another caller had already claimed this frame or a newer one.
         """
-        if not self._results.begin(frame.seq):
+        if not self._results.begin(frame.seq, frame):
             with self._stats_lock:
                 self._stats['superseded'] += 1
             return None
@@ -533,11 +533,18 @@ class GraspPerceptionNode(Node):
         frame = self._fresh_frame()
         if isinstance(frame, dict):
             return frame
+        max_age = self.config.node.service_max_age_s
+        running = [f for f in self._results.running().values()
+                   if max_age == 0 or time.monotonic() - f.received_mono <= max_age]
         outcome = None
-        if self._slot.claim(frame):
+        if running:
+            # A frame is being processed now: share its result rather than queue another
+            # computation behind it (a backlog of claimed frames is latency for everyone).
+            frame = max(running, key=lambda f: f.seq)
+        elif self.config.node.mode != 'continuous' and self._slot.claim(frame):
             outcome = self._run(frame)
         if outcome is None:
-            # Being processed by the worker or another call, or done already: share it.
+            # Done already, in progress, or (continuous) the worker's next frame: share it.
             outcome = self._results.wait(frame.seq, timeout=_RESULT_WAIT_S)
         if outcome is None:
             return {'reason': 'internal', 'stamp': frame.stamp_ns * 1e-9,

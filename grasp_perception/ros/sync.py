@@ -8,7 +8,7 @@ old frames instead of queueing them. Colour and depth are paired before, by
 from __future__ import annotations
 
 import threading
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 T = TypeVar('T')
 R = TypeVar('R')
@@ -76,33 +76,34 @@ class LatestSlot(Generic[T]):
 
 class SharedResults(Generic[R]):
     """
-    Results of frames keyed by stamp, computed once however many ask (single flight).
+    Results of frames keyed by arrival order, each computed once (single flight).
 
     A consumer calls :meth:`begin` before computing frame ``key``: True means it must
     compute and then :meth:`finish`; False means the frame (or a newer one) is done or
-    being computed by someone else, whose result :meth:`wait` returns. Only the newest
-    result is kept, so the state stays bounded.
+    being computed by someone else. :meth:`running` names the frames in progress and
+    :meth:`wait` returns the result of a frame or a newer one. Only the newest result
+    is kept, so the state stays bounded.
     """
 
     def __init__(self) -> None:
         """Start with no result."""
         self._cond = threading.Condition()
-        self._running: set[int] = set()
+        self._running: dict[int, Any] = {}
         self._key: int | None = None
         self._result: R | None = None
 
-    def begin(self, key: int) -> bool:
-        """Claim frame ``key``; False when it or a newer frame is done or in progress."""
+    def begin(self, key: int, info: Any = None) -> bool:
+        """Claim frame ``key`` (``info``: what :meth:`running` reports of it)."""
         with self._cond:
             if key in self._running or (self._key is not None and self._key >= key):
                 return False
-            self._running.add(key)
+            self._running[key] = info
             return True
 
     def finish(self, key: int, result: R) -> None:
         """Publish the result of a claimed frame and wake the waiters."""
         with self._cond:
-            self._running.discard(key)
+            self._running.pop(key, None)
             if self._key is None or key >= self._key:
                 self._key, self._result = key, result
             self._cond.notify_all()
@@ -112,17 +113,15 @@ class SharedResults(Generic[R]):
         with self._cond:
             return self._key, self._result
 
-    def wait(self, key: int, timeout: float | None) -> R | None:
-        """
-        Wait for the result of frame ``key`` or a newer one; None on timeout.
-
-        Also None when nobody is computing ``key`` and no result as new exists.
-        """
-        def ready() -> bool:
-            return (self._key is not None and self._key >= key) or key not in self._running
-
+    def running(self) -> dict[int, Any]:
+        """Return ``{key: info}`` of the frames being computed now."""
         with self._cond:
-            self._cond.wait_for(ready, timeout)
-            if self._key is not None and self._key >= key:
+            return dict(self._running)
+
+    def wait(self, key: int, timeout: float | None) -> R | None:
+        """Wait for the result of frame ``key`` or a newer one; None on timeout."""
+        with self._cond:
+            if self._cond.wait_for(lambda: self._key is not None and self._key >= key,
+                                   timeout):
                 return self._result
             return None
