@@ -18,7 +18,7 @@ test: setup
 	$(VENV)/bin/python -m pytest -q test
 
 lint: setup
-	$(VENV)/bin/python -m pytest -q test/test_flake8.py test/test_pep257.py
+	$(VENV)/bin/python -m pytest -q test/test_flake8.py test/test_pep257.py test/test_mypy.py
 
 clean:
 	rm -rf $(VENV) demo_out build *.egg-info

@@ -24,7 +24,7 @@ import mmap
 from pathlib import Path
 import shutil
 import struct
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, Generator, Iterable, Iterator
 import warnings
 
 from grasp_perception.camera import CameraIntrinsics
@@ -105,7 +105,7 @@ class RosbagsMessages:
     or bytes become the numpy arrays rosbags serialises.
     """
 
-    def message_class(self, msgtype: str) -> type:
+    def message_class(self, msgtype: str) -> type[Any]:
         """Return the dataclass of ``msgtype``."""
         return typestore().types[msgtype]
 
@@ -357,7 +357,7 @@ class _McapSalvage:
                                      'MCAP footer')
 
     def _records(self, buf: Any, pos: int, end: int, schemas: dict, channels: dict
-                 ) -> Iterator[tuple[_Connection, int, Any, int, int]]:
+                 ) -> Generator[tuple[_Connection, int, Any, int, int], None, bool]:
         """Yield the messages of the records in ``buf[pos:end]``; True at the data's end."""
         while pos < end:
             start = pos

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class CameraIntrinsics:
                 f'intrinsics image size must be > 0, got {self.width}x{self.height}')
 
     @classmethod
-    def from_matrix(cls, k: np.ndarray, width: int, height: int) -> 'CameraIntrinsics':
+    def from_matrix(cls, k: ArrayLike, width: int, height: int) -> 'CameraIntrinsics':
         """Build from a 3x3 camera matrix (or its 9 row-major values)."""
         k = np.asarray(k, dtype=np.float64).reshape(3, 3)
         return cls(fx=float(k[0, 0]), fy=float(k[1, 1]), cx=float(k[0, 2]),
@@ -72,7 +73,7 @@ class CameraIntrinsics:
             cx=(self.cx + 0.5) * factor - 0.5, cy=(self.cy + 0.5) * factor - 0.5,
             width=int(round(self.width * factor)), height=int(round(self.height * factor)))
 
-    def project(self, points: np.ndarray) -> np.ndarray:
+    def project(self, points: ArrayLike) -> NDArray[np.float64]:
         """Project (N, 3) camera-frame points (metres) to (N, 2) pixels ``(u, v)``."""
         points = np.asarray(points, dtype=np.float64)
         z = points[..., 2]
@@ -81,7 +82,7 @@ class CameraIntrinsics:
             v = self.fy * points[..., 1] / z + self.cy
         return np.stack([u, v], axis=-1)
 
-    def backproject(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+    def backproject(self, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> NDArray[np.float64]:
         """Back-project pixels ``(u, v)`` at depths ``z`` (metres) to (..., 3) points."""
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
@@ -89,7 +90,8 @@ class CameraIntrinsics:
         return np.stack([(u - self.cx) * z / self.fx, (v - self.cy) * z / self.fy, z], axis=-1)
 
 
-def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
+def check_depth(depth: ArrayLike, intrinsics: CameraIntrinsics | None = None
+                ) -> NDArray[np.float32]:
     """
     Validate a depth image and return it as float32 metres with NaN for invalid.
 
@@ -117,7 +119,7 @@ def check_depth(depth: np.ndarray, intrinsics: CameraIntrinsics | None = None) -
     return out
 
 
-def depth_from_millimetres(depth_mm: np.ndarray) -> np.ndarray:
+def depth_from_millimetres(depth_mm: ArrayLike) -> NDArray[np.float32]:
     """Convert REP-118 16UC1 depth (millimetres, 0 = invalid) to float32 metres, NaN invalid."""
     depth_mm = np.asarray(depth_mm)
     if depth_mm.ndim != 2 or not np.issubdtype(depth_mm.dtype, np.integer):
@@ -129,7 +131,7 @@ def depth_from_millimetres(depth_mm: np.ndarray) -> np.ndarray:
     return out
 
 
-def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
+def depth_to_millimetres(depth_m: ArrayLike) -> NDArray[np.uint16]:
     """Convert float metres (NaN invalid) to uint16 millimetres (0 invalid), rounded to 1 mm."""
     depth_m = np.asarray(depth_m, dtype=np.float64)
     mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0)
@@ -140,7 +142,7 @@ def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
 def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
                       mask: np.ndarray | None = None, *,
                       window: tuple[int, int, int, int] | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+                      ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """
     Back-project the valid pixels of a depth image.
 
@@ -181,7 +183,7 @@ def backproject_depth(depth: np.ndarray, intrinsics: CameraIntrinsics,
     return points, np.stack([u + u0, v + v0], axis=1)
 
 
-def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+def quaternion_to_matrix(q: ArrayLike) -> NDArray[np.float64]:
     """Rotation matrix of a quaternion ``[x, y, z, w]`` (normalised first)."""
     q = np.asarray(q, dtype=np.float64).reshape(4)
     n = np.linalg.norm(q)
@@ -195,7 +197,7 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     ])
 
 
-def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
+def matrix_to_quaternion(r: ArrayLike) -> NDArray[np.float64]:
     """Quaternion ``[x, y, z, w]`` (w >= 0) of a 3x3 rotation matrix."""
     r = np.asarray(r, dtype=np.float64)
     if r.shape != (3, 3):
@@ -213,9 +215,9 @@ def matrix_to_quaternion(r: np.ndarray) -> np.ndarray:
     else:
         s = np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
         q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
+    out = np.asarray(q, dtype=np.float64)
+    out /= np.linalg.norm(out)
+    return -out if out[3] < 0 else out
 
 
 @dataclass(frozen=True)
@@ -226,8 +228,8 @@ class RigidTransform:
     ``camera_to_base`` maps camera-frame points into the base frame.
     """
 
-    rotation: np.ndarray
-    translation: np.ndarray
+    rotation: NDArray[np.float64]
+    translation: NDArray[np.float64]
 
     def __post_init__(self) -> None:
         r = np.asarray(self.rotation, dtype=np.float64)
@@ -257,21 +259,21 @@ class RigidTransform:
         return cls(quaternion_to_matrix(quat_xyzw), np.asarray(xyz, dtype=np.float64))
 
     @classmethod
-    def from_matrix(cls, m: np.ndarray) -> 'RigidTransform':
+    def from_matrix(cls, m: ArrayLike) -> 'RigidTransform':
         m = np.asarray(m, dtype=np.float64)
         if m.shape != (4, 4):
             raise ValueError(f'homogeneous transform must be (4, 4), got {m.shape}')
         return cls(m[:3, :3], m[:3, 3])
 
     @property
-    def matrix(self) -> np.ndarray:
+    def matrix(self) -> NDArray[np.float64]:
         m = np.eye(4)
         m[:3, :3] = self.rotation
         m[:3, 3] = self.translation
         return m
 
     @property
-    def quaternion(self) -> np.ndarray:
+    def quaternion(self) -> NDArray[np.float64]:
         """Rotation as ``[x, y, z, w]``."""
         return matrix_to_quaternion(self.rotation)
 
@@ -282,10 +284,10 @@ class RigidTransform:
         return RigidTransform._unchecked(self.rotation @ other.rotation,
                                          self.rotation @ other.translation + self.translation)
 
-    def apply(self, points: np.ndarray) -> np.ndarray:
+    def apply(self, points: ArrayLike) -> NDArray[np.float64]:
         """Transform (..., 3) points."""
         return np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
 
-    def apply_vector(self, vectors: np.ndarray) -> np.ndarray:
+    def apply_vector(self, vectors: ArrayLike) -> NDArray[np.float64]:
         """Rotate (..., 3) direction vectors (no translation)."""
         return np.asarray(vectors, dtype=np.float64) @ self.rotation.T

@@ -20,7 +20,7 @@ import numpy as np
 from .camera import CameraIntrinsics, check_depth, depth_from_millimetres
 from .camera import depth_to_millimetres, RigidTransform
 from .config import FramesConfig
-from .types import GraspCandidate
+from .types import GraspCandidate, RejectReason
 
 #: Encoding: numpy dtype of a channel, channels.
 ENCODINGS: dict[str, tuple[str, int]] = {
@@ -137,7 +137,9 @@ def image_to_rgb(msg: Any) -> np.ndarray:
     pixels = image_pixels(msg)
     if order is None:
         return np.repeat(pixels[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(pixels[:, :, list(order)])
+    # Slices, not a fancy index: that copies channel by channel (2.4 ms vs 0.2 ms).
+    rgb = pixels[:, :, :3] if order == (0, 1, 2) else pixels[:, :, 2::-1]
+    return np.ascontiguousarray(rgb)
 
 
 def image_to_depth(msg: Any) -> np.ndarray:
@@ -262,7 +264,15 @@ def grasp_json(candidate: GraspCandidate, *, target: str) -> dict:
 def rejection_json(candidate: GraspCandidate) -> dict:
     """JSON of a rejected candidate: ``pixel`` [u, v] (None if unknown), ``reason``, ``detail``."""
     return {'pixel': [float(v) if np.isfinite(v) else None for v in candidate.pixel],
-            'reason': candidate.reason.value, 'detail': candidate.detail}
+            'reason': rejection_reason(candidate).value, 'detail': candidate.detail}
+
+
+def rejection_reason(candidate: GraspCandidate) -> RejectReason:
+    """Return the reason of a rejected candidate (ValueError for an accepted one)."""
+    if candidate.reason is None:
+        raise ValueError(f'candidate {candidate.instance} was accepted: it has no '
+                         'rejection reason')
+    return candidate.reason
 
 
 # -- encoding ---------------------------------------------------------------------------
@@ -270,7 +280,7 @@ def rejection_json(candidate: GraspCandidate) -> dict:
 class MessageFactory(Protocol):
     """Builds the messages of one library (rclpy or rosbags) by ``pkg/msg/Name``."""
 
-    def message_class(self, msgtype: str) -> type:
+    def message_class(self, msgtype: str) -> type[Any]:
         """Return the class of ``msgtype`` (for its constants)."""
 
     def __call__(self, msgtype: str, **fields: Any) -> Any:
@@ -351,7 +361,7 @@ class MessageCodec:
                          distortion_model='plumb_bob', d=[0.0] * 5, k=_floats(k.flat),
                          r=_floats(np.eye(3).flat), p=_floats(p.flat))
 
-    def point(self, xyz: Sequence[float]) -> Any:
+    def point(self, xyz: Sequence[float] | np.ndarray) -> Any:
         """Build a ``geometry_msgs/Point``."""
         x, y, z = _floats(xyz)
         return self.make('geometry_msgs/msg/Point', x=x, y=y, z=z)
@@ -396,7 +406,7 @@ class MessageCodec:
         def scale(x: float, y: float, z: float) -> Any:
             return self.make('geometry_msgs/msg/Vector3', x=x, y=y, z=z)
 
-        def at(xyz: Sequence[float]) -> Any:  # unrotated: the marker's own frame
+        def at(xyz: Sequence[float] | np.ndarray) -> Any:  # unrotated: the marker's own frame
             return self.make('geometry_msgs/msg/Pose', position=self.point(xyz),
                              orientation=self.make('geometry_msgs/msg/Quaternion', w=1.0))
 

@@ -23,7 +23,8 @@ def param(default: Any, description: str, *, min: float | None = None,  # noqa: 
     meta = {'description': description, 'min': min, 'max': max,
             'choices': choices, 'length': length}
     if isinstance(default, (list, tuple)):
-        return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+        frozen = tuple(default)
+        return field(default_factory=lambda: frozen, metadata=meta)
     return field(default=default, metadata=meta)
 
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .codec import grasp_json, rejection_json
+from .codec import candidate_pose, grasp_json, rejection_json, rejection_reason
 from .config import PipelineConfig
 from .pipeline import GraspPipeline
 from .sim.scene import generate_scene
@@ -53,12 +53,13 @@ def main(args: argparse.Namespace) -> int:
     print(f'{"rank":>4} {"pixel (u, v)":>14} {"x":>7} {"y":>7} {"z":>7}  {"tilt":>5}  (m, deg,'
           f' {target})')
     for rank, c in enumerate(result.accepted, start=1):
-        p = c.pose_base.translation
-        approach = c.pose_base.rotation[:, 2]
+        pose = candidate_pose(c, target='base')
+        p = pose.translation
+        approach = pose.rotation[:, 2]
         tilt = np.degrees(np.arccos(np.clip(-approach[2], -1, 1)))
         print(f'{rank:>4} {c.pixel[0]:>6.0f} {c.pixel[1]:>6.0f}  {p[0]:>7.3f} {p[1]:>7.3f} '
               f'{p[2]:>7.3f}  {tilt:>5.1f}')
     for c in result.rejected:
-        print(f'   - rejected {c.reason.value}: {c.detail}')
+        print(f'   - rejected {rejection_reason(c).value}: {c.detail}')
     print(f'wrote {out / "demo.png"} and {out / "grasps.json"}')
     return 0

@@ -42,7 +42,7 @@ import numpy as np
 
 from .bag import BagCorruptError, BagFrame, CODEC, find_rgbd_topics, GT_INSTANCES_TOPIC
 from .bag import open_bag, read_rgbd_frames, typestore
-from .codec import grasp_json, rejection_json, resolve_target
+from .codec import candidate_pose, grasp_json, rejection_json, resolve_target
 from .config import PipelineConfig
 from .pipeline import GraspPipeline
 from .types import PipelineResult, Segmentation
@@ -117,7 +117,7 @@ def score_best(frame: BagFrame, result: PipelineResult, *, height_tolerance_m: f
                                                frame.gt_depth[v, u])
         out['surface_error_mm'] = float(np.linalg.norm(best.position_camera - surface) * 1e3)
     if frame.gt_normals is not None and np.all(np.isfinite(frame.gt_normals[v, u])):
-        approach = best.pose_camera.rotation[:, 2]
+        approach = candidate_pose(best, target='camera').rotation[:, 2]
         cos = float(np.clip(-approach @ frame.gt_normals[v, u], -1.0, 1.0))
         out['normal_error_deg'] = float(np.degrees(np.arccos(cos)))
     return out

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from . import metrics
+from ..codec import rejection_reason
 from ..config import PipelineConfig
 from ..pipeline import GraspPipeline
 from ..segmentation.base import build_segmenter
@@ -28,8 +29,9 @@ from ..types import PipelineResult, Segmentation
 SETS = ('easy', 'medium')
 # Fixed per name: the scenes of one set do not change when --sets changes.
 SET_INDEX = {'easy': 0, 'medium': 1}
-BASELINES = {'lstsq_normal': {'grasp.normal_method': 'lstsq', 'grasp.refine_on_surface': False},
-             'raw_centroid': {'grasp.grasp_point': 'centroid'}}
+BASELINES: dict[str, dict[str, Any]] = {
+    'lstsq_normal': {'grasp.normal_method': 'lstsq', 'grasp.refine_on_surface': False},
+    'raw_centroid': {'grasp.grasp_point': 'centroid'}}
 SEGMENTERS = ('depth', 'maskrcnn', 'gt')
 
 
@@ -285,7 +287,9 @@ def _load_scene(path: Path):
         arrays = {name: data[name] for name in _SCENE_ARRAYS}
     objects = [SceneObject(**{**o, 'pose': RigidTransform.from_matrix(o['pose'])})
                for o in meta['objects']]
-    spec = BinSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta['bin'].items()})
+    bin_fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v
+                                  for k, v in meta['bin'].items()}
+    spec = BinSpec(**bin_fields)
     return Scene(**arrays, intrinsics=CameraIntrinsics(**meta['intrinsics']),
                  camera_to_base=RigidTransform.from_matrix(meta['camera_to_base']),
                  objects=objects, difficulty=meta['difficulty'], seed=meta['seed'], bin=spec,
@@ -378,7 +382,7 @@ def _dump_failure(folder: Path, record: dict, scene, truth: metrics.GroundTruth,
          'flat_residual_mm': _finite(s.flat_residual_m * 1e3, 2)}
         for r, (c, s) in enumerate(zip(result.accepted, frame.candidates))]
     detail['rejected'] = [
-        {'instance': int(c.instance), 'reason': c.reason.value, 'detail': c.detail,
+        {'instance': int(c.instance), 'reason': rejection_reason(c).value, 'detail': c.detail,
          'matched': metrics.best_overlap_id(result.segmentation.masks[c.instance], ids),
          'pixel': [float(x) for x in c.pixel]}
         for c in result.rejected]

@@ -35,7 +35,7 @@ def grasp_rotation(normal: np.ndarray, major_axis: np.ndarray | None = None) -> 
     candidates += [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])]
     for axis in candidates:
         x = axis - z * (axis @ z)
-        if np.linalg.norm(x) > 1e-6 * max(np.linalg.norm(axis), 1e-12):
+        if np.linalg.norm(x) > 1e-6 * max(float(np.linalg.norm(axis)), 1e-12):
             x /= np.linalg.norm(x)
             break
     # z x x written out: np.cross costs tens of microseconds on 3-vectors.

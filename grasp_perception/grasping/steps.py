@@ -81,8 +81,8 @@ class ObjectCrop:
         return int(np.count_nonzero(self.valid))
 
     @cached_property
-    def centroid(self) -> np.ndarray:
-        """Return the mask's moment centroid ``(u, v)``."""
+    def centroid(self) -> np.ndarray | None:
+        """Return the mask's moment centroid ``(u, v)``, None for an empty mask."""
         return mask_centroid(self.crop_mask)
 
     @cached_property
@@ -176,9 +176,9 @@ class GraspPixels:
                                min_circularity=g.hole_min_circularity,
                                min_size_ratio=g.hole_min_size_ratio) if g.use_holes else None
         if holes is not None:
-            pixel = holes.grasp_pixel
-            if obj.valid[int(round(pixel[1])), int(round(pixel[0]))]:
-                return GraspAttempt(pixel, 'hole_pair', holes.axis, g.edge_margin_px)
+            hole_pixel = holes.grasp_pixel
+            if obj.valid[int(round(hole_pixel[1])), int(round(hole_pixel[0]))]:
+                return GraspAttempt(hole_pixel, 'hole_pair', holes.axis, g.edge_margin_px)
         pixel = self._grasp_pixel(obj, region=self.region,
                                   min_clearance_px=self.min_clearance_px)
         if pixel is None:
@@ -186,7 +186,8 @@ class GraspPixels:
         return GraspAttempt(np.asarray(pixel, dtype=np.float64), g.grasp_point, None,
                             g.edge_margin_px)
 
-    def retries(self, first: GraspAttempt, reason: RejectReason) -> Iterator[GraspAttempt]:
+    def retries(self, first: GraspAttempt, reason: RejectReason | None
+                ) -> Iterator[GraspAttempt]:
         """Yield the attempts after ``first`` was rejected for ``reason``."""
         if self.grasp.max_attempts < 2:
             return
@@ -212,7 +213,10 @@ class GraspPixels:
         # A cup that does not seal or is too tilted at the first point (a crease, a
         # step between merged objects, a curved side) may fit elsewhere on the
         # object: other interior points, nearest the centroid first.
-        others = fallback_grasp_pixels(self.region, centroid=self.obj.centroid, tried=first.pixel,
+        centroid = self.obj.centroid
+        if centroid is None:
+            raise ValueError('object mask is empty: no centroid to order fallbacks by')
+        others = fallback_grasp_pixels(self.region, centroid=centroid, tried=first.pixel,
                                        min_clearance_px=self.min_clearance_px,
                                        spacing_px=2.0 * self.cup_px,
                                        count=self.grasp.max_attempts - 1)

@@ -22,7 +22,7 @@ __all__ = ['CODEC', 'depth_to_image', 'image_to_depth', 'image_to_rgb',
 
 
 @lru_cache(maxsize=None)
-def message_class(msgtype: str) -> type:
+def message_class(msgtype: str) -> type[Any]:
     """Import the rclpy message class of ``pkg/msg/Name`` (ValueError if not installed)."""
     pkg, kind, name = (msgtype.split('/') + ['', ''])[:3]
     try:
@@ -34,7 +34,7 @@ def message_class(msgtype: str) -> type:
 class RclpyMessages:
     """:class:`~grasp_perception.codec.MessageFactory` of rclpy messages."""
 
-    def message_class(self, msgtype: str) -> type:
+    def message_class(self, msgtype: str) -> type[Any]:
         """Return the rclpy class of ``msgtype``."""
         return message_class(msgtype)
 

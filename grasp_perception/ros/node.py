@@ -53,6 +53,7 @@ from . import conversions as conv
 from .params import config_value, descriptor, ros_value
 from .sync import LatestSlot, SharedResults
 from .. import codec
+from ..camera import CameraIntrinsics
 from ..config import from_flat, leaf_specs, PipelineConfig
 from ..pipeline import GraspPipeline
 from ..sync import ApproximateTimeSync
@@ -101,6 +102,13 @@ class Outcome:
     #: ``bad_frame`` (the input's fault) or ``internal`` (the node's), with ``error``.
     kind: str = ''
 
+    def produced(self) -> tuple[Header, PipelineResult]:
+        """Return the header and result of a processed frame (RuntimeError for a failed one)."""
+        if self.header is None or self.result is None:
+            raise RuntimeError(f'the outcome of frame {self.stamp_ns} has no header and result '
+                               f'(error: {self.error})')
+        return self.header, self.result
+
 
 class _Throttle:
     """
@@ -143,7 +151,7 @@ def _deserialize(raw: bytes, msg_type: type) -> Any:
                          f'({type(exc).__name__})') from None
 
 
-def _clip(text: str, limit: int = _LOG_MESSAGE_CHARS) -> str:
+def _clip(text: object, limit: int = _LOG_MESSAGE_CHARS) -> str:
     """One printable line of at most ``limit`` characters (messages quote input)."""
     text = ''.join(c if c.isprintable() else '?' for c in str(text))
     return text if len(text) <= limit else text[:limit] + f'... ({len(text)} chars)'
@@ -407,7 +415,8 @@ class GraspPerceptionNode(Node):
             self._waiting_since = None
         return outcome
 
-    def _decode(self, frame: RawFrame) -> tuple[Header, np.ndarray, np.ndarray, object]:
+    def _decode(self, frame: RawFrame
+                ) -> tuple[Header, np.ndarray, np.ndarray, CameraIntrinsics]:
         # The first camera_info may arrive just after the first images (another topic).
         if not self._info_ready.is_set():
             self._info_ready.wait(timeout=0.5)
@@ -443,21 +452,22 @@ class GraspPerceptionNode(Node):
         if outcome.error is not None:
             self._report_bad(outcome.error)
             return outcome
+        _, result = outcome.produced()
         t_pub = time.perf_counter()
         self._publish(outcome, rgb)
         t_end = time.perf_counter()
         now_ns = time.time_ns()
         callbacks = float(np.mean(self._callback_s)) * 2 if self._callback_s else 0.0
         overhead = decode_s + (t_end - t_pub) + callbacks
-        pipeline_ms = outcome.result.timing_ms.get('total', np.nan)
+        pipeline_ms = result.timing_ms.get('total', np.nan)
         with self._stats_lock:
             self._stats['processed'] += 1
             self._recent.append((time.monotonic(), (now_ns - frame.stamp_ns) * 1e-6,
                                  (now_ns - frame.received_ns) * 1e-6, pipeline_ms,
                                  overhead * 1e3, (t_end - t_start) * 1e3))
-            if not outcome.result.accepted:
+            if not result.accepted:
                 self._stats['no_grasp'] += 1
-        if not outcome.result.accepted:
+        if not result.accepted:
             self._log_throttled(
                 f'no valid grasp in the frame: {self._reasons(self._rejections(outcome))}',
                 level='info')
@@ -465,7 +475,7 @@ class GraspPerceptionNode(Node):
 
     @staticmethod
     def _rejections(outcome: Outcome) -> Counter:
-        return Counter(c.reason.value for c in outcome.result.rejected)
+        return Counter(codec.rejection_reason(c).value for c in outcome.produced()[1].rejected)
 
     @staticmethod
     def _reasons(counts: Counter) -> str:
@@ -474,7 +484,7 @@ class GraspPerceptionNode(Node):
         return ', '.join(f'{n} {reason}' for reason, n in counts.most_common())
 
     def _publish(self, outcome: Outcome, rgb: np.ndarray | None) -> None:
-        header, result, target = outcome.header, outcome.result, outcome.target
+        (header, result), target = outcome.produced(), outcome.target
         accepted = result.accepted
         if accepted:
             self._pose_pub.publish(conv.pose_stamped(accepted[0], header, target=target))
@@ -552,7 +562,7 @@ class GraspPerceptionNode(Node):
         if outcome.error is not None:
             return {'reason': outcome.kind, 'stamp': outcome.stamp_ns * 1e-9,
                     'error': _clip(outcome.error)}
-        if not outcome.result.accepted:
+        if not outcome.produced()[1].accepted:
             counts = self._rejections(outcome)
             return {'reason': 'no_grasp', 'stamp': outcome.stamp_ns * 1e-9,
                     'error': f'no valid grasp: {self._reasons(counts)}',
@@ -561,11 +571,11 @@ class GraspPerceptionNode(Node):
 
     @staticmethod
     def _grasps_json(outcome: Outcome) -> dict:
-        header = outcome.header
+        header, result = outcome.produced()
         stamp_ns = codec.stamp_ns(header.stamp)
         return {'frame': header.frame_id, 'stamp': stamp_ns * 1e-9, 'stamp_ns': stamp_ns,
                 'grasps': [codec.grasp_json(c, target=outcome.target)
-                           for c in outcome.result.accepted]}
+                           for c in result.accepted]}
 
     # -- problems and diagnostics -----------------------------------------------------
     def _report_bad(self, message: str, *, frame: bool = True) -> None:

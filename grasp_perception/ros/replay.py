@@ -22,9 +22,10 @@ import signal
 import sys
 import threading
 import time
-from typing import Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 
 from .conversions import message_class
@@ -45,7 +46,7 @@ def parse_remaps(items: Sequence[str] | None) -> dict[str, str]:
     return remaps
 
 
-def _has_header_first(cls: type) -> bool:
+def _has_header_first(cls: type[Any]) -> bool:
     fields = list(cls.get_fields_and_field_types().values())
     return bool(fields) and fields[0] == 'std_msgs/Header'
 
@@ -113,8 +114,8 @@ class BagPlayer:
                     self.skipped.append(f'{conn.topic} [{conn.msgtype}]')
         profile = (qos_profile_sensor_data if qos == 'sensor'
                    else QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        self.publishers = {}
-        self._stampable = {}
+        self.publishers: dict[str, Publisher] = {}
+        self._stampable: dict[str, bool] = {}
         for conn in self._connections:
             if conn.topic in self.publishers:
                 continue

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, MutableMapping, Sequence, TypeVar
 
 
 def private_domain_id(offset: int) -> int:
@@ -41,7 +41,10 @@ def fastdds_profile_path() -> str:
     return str(FASTDDS_PROFILE_FILE)
 
 
-def configure_environ(env: dict, domain_id: int) -> dict:
+_Env = TypeVar('_Env', bound=MutableMapping[str, str])
+
+
+def configure_environ(env: _Env, domain_id: int) -> _Env:
     """
     Set the domain, localhost-only discovery and the large-data DDS profile in ``env``.
 
@@ -255,7 +258,11 @@ def wait_frames_handled(client: 'Client', frames: int, *, timeout: float,
         wait_until(lambda: settled(frames), timeout=3, what='the last frame')
     except TimeoutError:
         pass
-    return settled(frames - 1)
+    result = settled(frames - 1)
+    if result is None:
+        raise RuntimeError('the node diagnostics no longer account for every frame received: '
+                           f'{node_diagnostics(client)}')
+    return result
 
 
 class CameraPublisher:

@@ -8,6 +8,9 @@ Vector images (points, normals) are kept as tuples of three (H, W) float32 chann
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import cast
+
 import cv2
 import numpy as np
 
@@ -67,7 +70,7 @@ def camera_points(z: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray) -> Vector
     return z * ray_x, z * ray_y, z
 
 
-def dot(a: VectorImage, b: VectorImage) -> np.ndarray:
+def dot(a: Sequence[np.ndarray], b: Sequence[np.ndarray]) -> np.ndarray:
     """Return the per-pixel dot product of two vector images."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
@@ -326,8 +329,9 @@ def cell_footprint(points: VectorImage, normals: VectorImage, valid: np.ndarray,
                    [0.0, 0.0, 1.0]])
     m = rz @ rot
     o = rz @ (t - np.asarray(bin_center, dtype=np.float64))
-    q = [sum(np.float32(m[i, j]) * points[j] for j in range(3)) + np.float32(o[i])
-         for i in range(3)]
+    # Sums of (H, W) arrays: arrays, though the stubs type ``float32 * array`` as a scalar.
+    q = [cast(np.ndarray, sum(np.float32(m[i, j]) * points[j] for j in range(3)))
+         + np.float32(o[i]) for i in range(3)]
     up = sum(np.float32(m[2, j]) * normals[j] for j in range(3))
     half = np.asarray(bin_size[:2], dtype=np.float64) / 2.0
     wall_h = float(bin_size[2])

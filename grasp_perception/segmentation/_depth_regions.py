@@ -235,7 +235,8 @@ def _relabel_stats(stats: dict, root: np.ndarray) -> dict:
     a, b = root[stats['a']], root[stats['b']]
     m = int(root.max()) + 1
     inner = a == b
-    per = np.bincount(root, weights=stats['perimeter'], minlength=m)
+    # float64 with weights (the stubs say intp).
+    per: np.ndarray = np.bincount(root, weights=stats['perimeter'], minlength=m)
     # A boundary inside a merged region was counted on both of its sides.
     per -= 2.0 * np.bincount(a[inner], weights=stats['near'][inner], minlength=m)
     keep = ~inner
@@ -448,8 +449,8 @@ def _sandwiched(stats: dict, candidate: np.ndarray, chroma: np.ndarray,
     idx = np.flatnonzero(candidate)
     by_region: dict[int, list[int]] = {}
     for i in idx:
-        by_region.setdefault(int(stats['a'][i]), []).append(i)
-        by_region.setdefault(int(stats['b'][i]), []).append(i)
+        by_region.setdefault(int(stats['a'][i]), []).append(int(i))
+        by_region.setdefault(int(stats['b'][i]), []).append(int(i))
     for t, pairs in by_region.items():
         if len(pairs) < 2:
             continue

@@ -359,11 +359,11 @@ class DepthSegmenter:
             return Segmentation.empty(labels.shape)
         area = np.bincount(labels.ravel(), minlength=n + 1)
         slices = ndimage.find_objects(labels)
-        ids = [i for i in range(1, n + 1)
-               if area[i] >= cfg.min_area_px and slices[i - 1] is not None]
-        if not ids:
+        kept = [i for i in range(1, n + 1)
+                if area[i] >= cfg.min_area_px and slices[i - 1] is not None]
+        if not kept:
             return Segmentation.empty(labels.shape)
-        ids = np.asarray(ids)
+        ids = np.asarray(kept)
         size = 1.0 - np.exp(-area[ids] / (t.score_area_factor * cfg.min_area_px))
         outline = t.score_base + (1.0 - t.score_base) * clear[ids]
         scores = np.clip(outline * size, 0.0, 1.0)

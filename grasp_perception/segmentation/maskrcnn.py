@@ -32,7 +32,7 @@ import functools
 import logging
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +40,13 @@ from ..camera import CameraIntrinsics
 from ..checkpoint import load_torch_file
 from ..config import SegmentationConfig
 from ..types import CellGeometry, Segmentation
+
+if TYPE_CHECKING:
+    import torch
+    # torchvision ships no types: its MaskRCNN (a torch.nn.Module) is Any to mypy.
+    from torchvision.models.detection import MaskRCNN
+
+    from .sam import SamRefiner
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +121,7 @@ def encode_input(rgb: np.ndarray | None, depth: np.ndarray | None,
     """
     if input not in INPUTS:
         raise ValueError(f'input {input!r} is not one of {list(INPUTS)}')
-    planes = []
+    planes: list[np.ndarray] = []
     if input in ('rgb', 'rgbd'):
         if rgb is None:
             raise ValueError(f'input {input!r} needs an rgb image')
@@ -147,7 +154,7 @@ def create_model(arch: str, *, input: str = 'rgb',  # noqa: A002
                  max_size: int | None = None, score_threshold: float = 0.05,
                  nms_threshold: float = 0.5, detections_per_image: int = 100,
                  rpn_pre_nms_top_n_test: int = 1000, rpn_post_nms_top_n_test: int = 1000,
-                 rois_per_image: int = 512, frozen_bn: bool = False) -> Any:
+                 rois_per_image: int = 512, frozen_bn: bool = False) -> MaskRCNN:
     """
     Build a randomly initialised torchvision ``MaskRCNN`` (nothing is downloaded).
 
@@ -240,7 +247,7 @@ def create_model(arch: str, *, input: str = 'rgb',  # noqa: A002
     return model
 
 
-def first_conv_name(model: Any) -> str:
+def first_conv_name(model: MaskRCNN) -> str:
     """Dotted name of the backbone's first convolution (the image stem)."""
     import torch
     for name, module in model.backbone.body.named_modules():
@@ -249,7 +256,7 @@ def first_conv_name(model: Any) -> str:
     raise ValueError('model has no convolution in its backbone')
 
 
-def _widen_first_conv(model: Any, channels: int) -> None:
+def _widen_first_conv(model: MaskRCNN, channels: int) -> None:
     import torch
     name = first_conv_name(model)
     parent_name, _, leaf = name.rpartition('.')
@@ -259,12 +266,12 @@ def _widen_first_conv(model: Any, channels: int) -> None:
                           old.padding, bias=old.bias is not None)
     with torch.no_grad():
         new.weight.copy_(widen_conv_weight(old.weight, channels))
-        if old.bias is not None:
+        if old.bias is not None and new.bias is not None:
             new.bias.copy_(old.bias)
     setattr(parent, leaf, new)
 
 
-def widen_conv_weight(weight: Any, channels: int) -> Any:
+def widen_conv_weight(weight: torch.Tensor, channels: int) -> torch.Tensor:
     """
     Widen a 3-channel stem filter ``(O, 3, k, k)`` to ``channels`` inputs.
 
@@ -412,7 +419,7 @@ def check_weights(info: WeightsInfo, *, arch: str, input: str) -> None:  # noqa:
                            f'{input!r} has {INPUT_CHANNELS[input]} channels')
 
 
-def load_state_dict_checked(model: Any, state_dict: dict, *, path: str = '') -> None:
+def load_state_dict_checked(model: torch.nn.Module, state_dict: dict, *, path: str = '') -> None:
     """
     ``model.load_state_dict`` with a clear WeightsError for any key or shape mismatch.
 
@@ -436,7 +443,7 @@ def load_state_dict_checked(model: Any, state_dict: dict, *, path: str = '') -> 
     model.load_state_dict({k: v for k, v in state_dict.items() if k in own}, strict=False)
 
 
-def save_weights(model: Any, path: str | os.PathLike, *, arch: str, input: str,  # noqa: A002
+def save_weights(model: MaskRCNN, path: str | os.PathLike, *, arch: str, input: str,  # noqa: A002
                  extra: dict | None = None) -> None:
     """
     Write the model's weights with their metadata (what ``maskrcnn.weights`` takes).
@@ -452,7 +459,7 @@ def save_weights(model: Any, path: str | os.PathLike, *, arch: str, input: str, 
     _atomic_save(obj, path)
 
 
-def _min_size(model: Any) -> int:
+def _min_size(model: MaskRCNN) -> int:
     size = model.transform.min_size
     return int(size[0] if isinstance(size, (tuple, list)) else size)
 
@@ -466,7 +473,7 @@ def _atomic_save(obj: Any, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
-def resolve_device(device: str) -> Any:
+def resolve_device(device: str) -> torch.device:
     """``'auto'`` -> cuda when available, else cpu; 'cuda' without a GPU raises."""
     import torch
     if device not in ('auto', 'cpu', 'cuda') and not str(device).startswith('cuda:'):
@@ -480,7 +487,7 @@ def resolve_device(device: str) -> Any:
 
 # -- CPU inference kernels -------------------------------------------------------------
 
-def fold_batchnorm(model: Any) -> int:
+def fold_batchnorm(model: torch.nn.Module) -> int:
     """
     Fold each inference-mode batch norm into the convolution before it, in place.
 
@@ -525,17 +532,18 @@ def fold_batchnorm(model: Any) -> int:
         norm = getattr(parent, norm_name)
         if not (type(conv) is torch.nn.Conv2d and isinstance(norm, norm_types)):
             continue
-        if getattr(norm, 'running_var', None) is None:
+        # Both are None together (track_running_stats=False).
+        running_var = getattr(norm, 'running_var', None)
+        running_mean = getattr(norm, 'running_mean', None)
+        if running_var is None or running_mean is None:
             continue  # batch statistics even in eval: nothing to fold
         with torch.no_grad():
-            gamma = norm.weight if norm.weight is not None else torch.ones_like(
-                norm.running_var)
-            beta = norm.bias if norm.bias is not None else torch.zeros_like(
-                norm.running_var)
-            scale = gamma * torch.rsqrt(norm.running_var + norm.eps)
+            gamma = norm.weight if norm.weight is not None else torch.ones_like(running_var)
+            beta = norm.bias if norm.bias is not None else torch.zeros_like(running_var)
+            scale = gamma * torch.rsqrt(running_var + norm.eps)
             bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
             conv.weight.mul_(scale.reshape(-1, 1, 1, 1))
-            conv.bias = torch.nn.Parameter(beta + (bias - norm.running_mean) * scale,
+            conv.bias = torch.nn.Parameter(beta + (bias - running_mean) * scale,
                                            requires_grad=False)
         setattr(parent, norm_name, torch.nn.Identity())
         folded += 1
@@ -559,6 +567,7 @@ def _winograd_conv2d_type() -> type:
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             if x.device.type != 'cpu' or x.dtype != torch.float32 or x.dim() != 4 \
                     or x.shape[0] == 0 or self.weight.dtype != torch.float32 \
+                    or isinstance(self.padding, str) \
                     or (torch.is_grad_enabled()
                         and (x.requires_grad or self.weight.requires_grad)):
                 return super().forward(x)
@@ -578,7 +587,7 @@ def winograd_available() -> bool:
         return False
 
 
-def use_winograd_convs(model: Any) -> int:
+def use_winograd_convs(model: torch.nn.Module) -> int:
     """
     Swap every 3x3, stride-1, ungrouped ``Conv2d`` of ``model`` for a Winograd one.
 
@@ -606,7 +615,7 @@ def use_winograd_convs(model: Any) -> int:
     return swapped
 
 
-def optimize_for_cpu(model: Any) -> dict:
+def optimize_for_cpu(model: torch.nn.Module) -> dict:
     """
     Prepare a Mask R-CNN for CPU inference, in place: eval mode, folded norms, Winograd.
 
@@ -631,7 +640,8 @@ class MaskRCNNPredictor:
     torchvision's full-image float pasting.
     """
 
-    def __init__(self, model: Any, *, arch: str, input: str, device: Any,  # noqa: A002
+    def __init__(self, model: MaskRCNN, *, arch: str, input: str,  # noqa: A002
+                 device: torch.device | str,
                  half: bool = False, score_threshold: float = 0.5,
                  nms_threshold: float = 0.5, detections_per_image: int = 50,
                  mask_threshold: float = 0.5, min_mask_area_px: int = 0,
@@ -687,10 +697,11 @@ class MaskRCNNPredictor:
         h, w = image.shape[1:]
         with torch.inference_mode(), torch.autocast('cuda', dtype=torch.float16,
                                                     enabled=self.half):
-            boxes, scores, probs = self._forward(torch.from_numpy(image).to(self.device))
-        boxes = boxes.float().cpu().numpy()
-        scores = scores.float().cpu().numpy()
-        probs = probs.float().cpu().numpy()
+            boxes_t, scores_t, probs_t = self._forward(
+                torch.from_numpy(image).to(self.device))
+        boxes = boxes_t.float().cpu().numpy()
+        scores = scores_t.float().cpu().numpy()
+        probs = probs_t.float().cpu().numpy()
         if self.fast_paste:
             masks = paste_masks(probs, boxes, (h, w), threshold=self.mask_threshold)
         else:
@@ -701,7 +712,8 @@ class MaskRCNNPredictor:
         keep = masks.reshape(len(masks), h * w).sum(axis=1) >= max(self.min_mask_area_px, 1)
         return Segmentation(masks[keep], scores[keep], boxes[keep])
 
-    def _forward(self, tensor: Any) -> tuple[Any, Any, Any]:
+    def _forward(self, tensor: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         import torch
         import torchvision
         from torchvision.models.detection.roi_heads import maskrcnn_inference
@@ -828,7 +840,8 @@ def build_maskrcnn(weights_path: str | os.PathLike | None, device: str = 'auto',
     if input not in INPUTS:
         raise ValueError(f'input {input!r} is not one of {list(INPUTS)}')
     dev = resolve_device(device)
-    state_dict, info = None, None
+    state_dict: dict | None = None
+    info: WeightsInfo | None = None
     num_classes = 2
     if weights_path is not None:
         state_dict, info = read_weights(weights_path)
@@ -843,7 +856,7 @@ def build_maskrcnn(weights_path: str | os.PathLike | None, device: str = 'auto',
                              detections_per_image=detections_per_image,
                              rpn_pre_nms_top_n_test=rpn_pre_nms_top_n,
                              rpn_post_nms_top_n_test=rpn_post_nms_top_n)
-    if state_dict is not None:
+    if state_dict is not None and info is not None:  # both are read together
         load_state_dict_checked(model, state_dict, path=info.path)
         if num_classes > 2:
             log.info('%s has %d classes; merging its foreground classes into "object"',
@@ -868,7 +881,7 @@ class MaskRCNNSegmenter:
 
     name = 'maskrcnn'
 
-    def __init__(self, predictor: MaskRCNNPredictor, *, refiner: Any = None) -> None:
+    def __init__(self, predictor: MaskRCNNPredictor, *, refiner: SamRefiner | None = None) -> None:
         self.predictor = predictor
         self.refiner = refiner
 

@@ -15,13 +15,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..checkpoint import load_torch_file
 from ..config import SamConfig
 from ..types import Segmentation
+
+if TYPE_CHECKING:
+    import torch
 
 
 SAM_TYPES = ('vit_b', 'vit_l', 'vit_h', 'vit_t')
@@ -78,7 +81,8 @@ def read_sam_checkpoint(path: str | os.PathLike, *, model_type: str) -> dict:
 class SamRefiner:
     """A loaded SAM: refines a :class:`Segmentation` of one RGB image with its boxes."""
 
-    def __init__(self, model: Any, predictor_cls: type, *, model_type: str, device: Any,
+    def __init__(self, model: torch.nn.Module, predictor_cls: type, *, model_type: str,
+                 device: torch.device | str,
                  min_score: float = 0.8, half: bool = True) -> None:
         import torch
         self.model_type = model_type

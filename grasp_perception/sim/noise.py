@@ -128,7 +128,7 @@ def add_depth_noise(depth_clean: np.ndarray, normals: np.ndarray,
         invalid |= edges & (u < 0.55 * p)
         grown = cv2.dilate(edges.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         invalid |= grown & (u >= 0.55 * p) & (u < 0.75 * p)
-        dropout = np.float32(0.0015 * holes)
+        dropout: np.floating | np.ndarray = np.float32(0.0015 * holes)
         if albedo is not None:
             dropout = dropout + np.float32(0.03 * holes) * (np.asarray(albedo) < 0.03)
         invalid |= u > 1.0 - dropout

@@ -59,8 +59,8 @@ class Render:
     normals: np.ndarray      # float32 camera-frame unit normals facing the camera, NaN none
     points: np.ndarray       # float64 base-frame hit points, NaN none
     surface_index: np.ndarray  # int32 index into the surface list, -1 none
-    rgb_linear: np.ndarray = field(default=None)  # float32 linear RGB in [0, 1]
-    albedo_luma: np.ndarray = field(default=None)  # float32 surface brightness
+    rgb_linear: np.ndarray | None = field(default=None)  # float32 linear RGB in [0, 1]
+    albedo_luma: np.ndarray | None = field(default=None)  # float32 surface brightness
 
 
 def box_mesh(lo, hi) -> tuple[np.ndarray, np.ndarray]:
@@ -102,15 +102,20 @@ def camera_rays(intrinsics: CameraIntrinsics, camera_to_base: RigidTransform,
 def make_raycasting_scene(meshes) -> tuple[o3d.t.geometry.RaycastingScene, list[int]]:
     """Build a RaycastingScene of ``(vertices, triangles)`` pairs; return it and the ids."""
     scene = o3d.t.geometry.RaycastingScene()
-    ids = [scene.add_triangles(o3d.core.Tensor(np.asarray(v, dtype=np.float32)),
-                               o3d.core.Tensor(np.asarray(t, dtype=np.uint32)))
-           for v, t in meshes]
+    # open3d's stubs lack the defaults of Tensor's dtype and device arguments.
+    ids = [
+        scene.add_triangles(
+            o3d.core.Tensor(np.asarray(v, dtype=np.float32)),  # type: ignore[call-overload]
+            o3d.core.Tensor(np.asarray(t, dtype=np.uint32)))  # type: ignore[call-overload]
+        for v, t in meshes]
     return scene, ids
 
 
 def cast(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, np.ndarray]:
     """Cast (N, 6) rays; returns numpy ``t_hit``, ``geometry_ids``, ``primitive_normals``."""
-    out = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)))
+    # open3d's stubs lack the defaults of Tensor's dtype and device arguments.
+    out = scene.cast_rays(o3d.core.Tensor(  # type: ignore[call-overload]
+        np.ascontiguousarray(rays, dtype=np.float32)))
     return {'t_hit': out['t_hit'].numpy(), 'geometry_ids': out['geometry_ids'].numpy(),
             'primitive_normals': out['primitive_normals'].numpy()}
 
@@ -118,6 +123,8 @@ def cast(scene: o3d.t.geometry.RaycastingScene, rays: np.ndarray) -> dict[str, n
 def _decal_mask(surface: Surface, local: np.ndarray, local_n: np.ndarray) -> np.ndarray:
     """Pixels of a box covered by its printed label or packing tape."""
     decal = surface.decal
+    if decal is None:
+        raise ValueError('_decal_mask: the surface has no decal')
     axis = decal['axis']
     others = [a for a in range(3) if a != axis]
     on_face = np.argmax(np.abs(local_n), axis=1) == axis
@@ -181,6 +188,8 @@ def render(surfaces: list[Surface], intrinsics: CameraIntrinsics,
         sel = order[bounds[k]:bounds[k + 1]]
         if not len(sel):
             continue
+        if s.pose is None:
+            raise ValueError(f'surface {k}: an object surface (with a shape) needs its pose')
         local = s.pose.inverse().apply(points[sel])
         local_n = normals[sel].astype(np.float64) @ s.pose.rotation
         n = s.pose.apply_vector(s.shape.surface_normals(local, local_n))

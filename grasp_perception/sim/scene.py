@@ -716,6 +716,8 @@ def generate_scene(*, rng: np.random.Generator | int | None = None, difficulty: 
     objects = [obj for obj, _, _ in placed]
     _visibility(objects, [(s, d) for _, s, d in placed], out, intrinsics, camera_to_base)
 
+    if out.rgb_linear is None:
+        raise RuntimeError('render returned no colour image (rgb_linear)')
     if noise:
         depth = sensor.add_depth_noise(out.depth, out.normals, intrinsics, rng=rng,
                                        albedo=out.albedo_luma,

@@ -88,7 +88,7 @@ def params_document(scene: Scene) -> dict:
 def coco_annotations(scene: Scene, image_id: int, first_ann_id: int) -> list[dict]:
     """COCO instance annotations (RLE masks) of a scene's visible objects."""
     from pycocotools import mask as mask_utils
-    anns = []
+    anns: list[dict] = []
     for obj in scene.objects:
         if obj.pixel_count == 0:
             continue

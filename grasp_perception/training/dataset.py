@@ -12,13 +12,16 @@ import contextlib
 import io
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, TYPE_CHECKING
 
 import numpy as np
 
 from .augment import augment_sample, AugmentParams
 from ..camera import depth_from_millimetres
 from ..segmentation.maskrcnn import encode_input, INPUTS
+
+if TYPE_CHECKING:
+    import torch
 
 ANNOTATIONS = 'annotations.json'
 
@@ -115,7 +118,10 @@ class CocoInstanceDataset:
             rgb = _read_image(self.root / info['file_name'], depth=False)
         if self.input in ('depth', 'rgbd'):
             depth = _read_image(self.root / info['depth_file'], depth=True)
-        shape = (rgb if rgb is not None else depth).shape[:2]
+        first = rgb if rgb is not None else depth
+        if first is None:
+            raise ValueError(f'input {self.input!r} reads neither a colour nor a depth image')
+        shape = first.shape[:2]
         if rgb is not None and depth is not None and depth.shape != shape:
             raise ValueError(f'image {info["file_name"]}: depth {depth.shape} vs colour '
                              f'{shape}')
@@ -128,7 +134,7 @@ class CocoInstanceDataset:
             masks[i] = m > 0
         return rgb, depth, masks
 
-    def __getitem__(self, index: int) -> tuple[Any, dict]:
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, dict]:
         """``(image (C, H, W) float32 tensor, target)`` with boxes, labels (all 1), masks."""
         import torch
         rgb, depth, masks = self.load(index)

@@ -23,7 +23,7 @@ import math
 from pathlib import Path
 import sys
 import time
-from typing import Any
+from typing import cast, TYPE_CHECKING
 
 import numpy as np
 
@@ -31,6 +31,11 @@ from .dataset import CocoInstanceDataset, collate
 from ..checkpoint import load_torch_file
 from ..evaluation import metrics
 from ..segmentation import maskrcnn as mr
+
+if TYPE_CHECKING:
+    import torch
+    # torchvision ships no types: its MaskRCNN (a torch.nn.Module) is Any to mypy.
+    from torchvision.models.detection import MaskRCNN
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +121,7 @@ def lr_at(iteration: int, *, total: int, heads_iters: int, lr: float,
     return base
 
 
-def set_phase(model: Any, heads_only: bool) -> None:
+def set_phase(model: MaskRCNN, heads_only: bool) -> None:
     """
     Freeze (heads phase) or unfreeze the backbone's body.
 
@@ -132,7 +137,7 @@ def set_phase(model: Any, heads_only: bool) -> None:
                 m.eval()
 
 
-def init_from(model: Any, path: str, *, arch: str, input: str) -> None:  # noqa: A002
+def init_from(model: torch.nn.Module, path: str, *, arch: str, input: str) -> None:  # noqa: A002
     """
     Initialise ``model`` from another Mask R-CNN's weights (own or torchvision COCO).
 
@@ -159,15 +164,15 @@ def init_from(model: Any, path: str, *, arch: str, input: str) -> None:  # noqa:
     mr.load_state_dict_checked(model, state, path=path)
 
 
-def _merge_rows(t: Any, classes: int, per_class: int) -> Any:
+def _merge_rows(t: torch.Tensor, classes: int, per_class: int) -> torch.Tensor:
     import torch
     t = t.reshape(classes, per_class, *t.shape[1:])
     merged = torch.stack([t[0], t[1:].mean(dim=0)])
     return merged.reshape(2 * per_class, *t.shape[2:])
 
 
-def evaluate_ap(model: Any, dataset: CocoInstanceDataset, *, arch: str, input: str,  # noqa: A002
-                device: Any) -> dict:
+def evaluate_ap(model: MaskRCNN, dataset: CocoInstanceDataset, *, arch: str,
+                input: str, device: torch.device | str) -> dict:  # noqa: A002
     """
     Mask AP of ``model`` on ``dataset`` (``metrics.coco_ap``, no area rule).
 
@@ -254,7 +259,12 @@ def train(data: str | Path, *, arch: str, input: str, out: str | Path,  # noqa: 
     train_set = CocoInstanceDataset(data, input=input, augment=augment, seed=seed)
     val_set = CocoInstanceDataset(val, input=input) if val else None
     per_epoch = math.ceil(len(train_set) / batch_size)
-    total = max_iters if max_iters is not None else epochs * per_epoch
+    if max_iters is not None:
+        total = max_iters
+    elif epochs is not None:
+        total = epochs * per_epoch
+    else:  # checked above
+        raise ValueError('give exactly one of max_iters and epochs')
     heads_iters = int(round(total * heads_fraction))
     lr = BASE_LR * batch_size / REFERENCE_BATCH if lr is None else float(lr)
     if not lr > 0:
@@ -299,7 +309,10 @@ def train(data: str | Path, *, arch: str, input: str, out: str | Path,  # noqa: 
         train_set.set_epoch(epoch)
         order = np.random.default_rng([seed, epoch]).permutation(len(train_set)).tolist()
         batches = [order[i:i + batch_size] for i in range(0, len(order), batch_size)]
-        loader = torch.utils.data.DataLoader(train_set, batch_sampler=batches[offset:],
+        # CocoInstanceDataset is a duck-typed map-style dataset (no torch import at
+        # module level), not a torch Dataset subclass.
+        dataset = cast('torch.utils.data.Dataset[tuple[torch.Tensor, dict]]', train_set)
+        loader = torch.utils.data.DataLoader(dataset, batch_sampler=batches[offset:],
                                              collate_fn=collate, num_workers=workers)
         for images, targets in loader:
             heads_only = iteration < heads_iters
@@ -353,9 +366,10 @@ def train(data: str | Path, *, arch: str, input: str, out: str | Path,  # noqa: 
     return result
 
 
-def _load_resume(path: str | Path, model: Any, optimizer: Any, *, arch: str,
+def _load_resume(path: str | Path, model: torch.nn.Module,
+                 optimizer: torch.optim.Optimizer, *, arch: str,
                  input: str,  # noqa: A002
-                 total: int, result: TrainResult, device: Any) -> int:
+                 total: int, result: TrainResult, device: torch.device) -> int:
     import torch
     p = Path(path)
     obj = load_torch_file(p, what='resume checkpoint')
