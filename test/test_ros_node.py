@@ -115,9 +115,9 @@ def pose_arrays(msg):
     return np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
 
 
-def replay(data, tmp_name, *options):
+def replay(data, tmp_name, *options, profile=True):
     proc = Proc(replay_command(data['bag'], '--wait-subscribers', '1', *options),
-                domain_id=DOMAIN, log_path=data['dir'] / f'{tmp_name}.log')
+                domain_id=DOMAIN, log_path=data['dir'] / f'{tmp_name}.log', profile=profile)
     try:
         assert proc.wait(timeout=90) == 0, proc.output()
     finally:
@@ -454,3 +454,30 @@ def test_node_and_process_pair_and_grasp_alike_on_jittered_stamps(data, offline,
     finally:
         node.stop()
     assert 'Traceback' not in node.output()
+
+
+def test_every_frame_arrives_without_a_profile_in_the_environment(data, client):
+    """
+    Node and replayer as a user starts them: no FASTRTPS_DEFAULT_PROFILES_FILE set.
+
+    Each applies the shipped large-image profile itself; with Fast DDS's defaults, frames
+    of this size were lost between the two processes (0 of 6 in one measurement).
+    """
+    client.subscribe('/diagnostics', DiagnosticArray)
+    node = Proc(node_command('--params-file', str(data['params']), namespace='/plain'),
+                domain_id=DOMAIN, log_path=data['dir'] / 'node_plain.log', profile=False)
+    name = '/plain/grasp_perception_node'
+    try:
+        wait_until(lambda: node_diagnostics(client, name), timeout=30, what='the node',
+                   procs=[node])
+        remaps = [arg for topic in CAMERA_TOPICS
+                  for arg in ('--remap', f'{topic}:={topic.replace("/camera/", "/plain/")}')]
+        replay(data, 'replay_plain', '--topics', *CAMERA_TOPICS, '--rate', '2', *remaps,
+               profile=False)
+        n = len(data['frames'])
+        diag = wait_until(lambda: int(node_diagnostics(client, name).get('frames_received', 0))
+                          >= n and node_diagnostics(client, name), timeout=20,
+                          what=f'all {n} frames', procs=[node])
+        assert diag['frames_received'] == str(n) and diag['bad_frames'] == '0', diag
+    finally:
+        node.stop()

@@ -52,6 +52,7 @@ from visualization_msgs.msg import MarkerArray
 from . import conversions as conv
 from .params import config_value, descriptor, ros_value
 from .sync import LatestSlot, SharedResults
+from .transport import apply_default_profile
 from .. import codec
 from ..camera import CameraIntrinsics
 from ..config import from_flat, leaf_specs, PipelineConfig
@@ -724,6 +725,7 @@ def main(args: list[str] | None = None) -> int:
             print(f'{NODE_NAME}: cannot start: params file {path} does not exist',
                   file=sys.stderr)
             return 1
+    apply_default_profile()  # before rclpy.init: Fast DDS reads it when it starts
     try:
         rclpy.init(args=args)
     except RCLError as exc:  # e.g. a params file rcl cannot parse

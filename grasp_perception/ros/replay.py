@@ -29,6 +29,7 @@ from rclpy.publisher import Publisher
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 
 from .conversions import message_class
+from .transport import apply_default_profile
 from ..bag import check_bag_path
 from ..codec import header_stamp_ns, with_header_stamp
 
@@ -246,6 +247,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f'--wait-subscribers {args.wait_subscribers} must be >= 0')
     # rclpy's handlers would invalidate the context under a publish (a traceback);
     # ours stop the loop between messages instead.
+    apply_default_profile()  # before rclpy.init: Fast DDS reads it when it starts
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
     caught: list[int] = []

@@ -18,27 +18,14 @@ import threading
 import time
 from typing import Any, Callable, MutableMapping, Sequence, TypeVar
 
+from .transport import fastdds_profile_path, PROFILE_VARIABLES
+
 
 def private_domain_id(offset: int) -> int:
     """Pick a ROS domain id unlikely to clash with concurrent runs (0 <= offset < 5)."""
     if not 0 <= offset < 5:
         raise ValueError(f'offset must be in 0..4, got {offset}')
     return 10 + (os.getpid() % 40) * 5 + offset
-
-
-#: Fast DDS profile for 1 MB images over best-effort QoS on one host. With the default
-#: transports, half of the 640x480 frames of a 10 Hz best-effort stream are lost here
-#: (UDP fragments overflow the default socket buffer); a large shared-memory segment
-#: carries them whole (docs/node.md, "Large images over DDS"). Tests and benchmarks
-#: run from a source checkout, where it lies in config/.
-FASTDDS_PROFILE_FILE = Path(__file__).resolve().parents[2] / 'config' / 'fastdds.xml'
-
-
-def fastdds_profile_path() -> str:
-    """Return the path of the shipped Fast DDS profile (config/fastdds.xml)."""
-    if not FASTDDS_PROFILE_FILE.exists():
-        raise FileNotFoundError(f'Fast DDS profile {FASTDDS_PROFILE_FILE} is missing')
-    return str(FASTDDS_PROFILE_FILE)
 
 
 _Env = TypeVar('_Env', bound=MutableMapping[str, str])
@@ -52,7 +39,7 @@ def configure_environ(env: _Env, domain_id: int) -> _Env:
     """
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
-    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', fastdds_profile_path())
+    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(fastdds_profile_path()))
     return env
 
 
@@ -77,12 +64,22 @@ def replay_command(bag: str | Path, *options: str) -> list[str]:
 class Proc:
     """A child process with its output in ``log_path``; stopped with SIGINT, then killed."""
 
-    def __init__(self, cmd: Sequence[str], *, domain_id: int, log_path: str | Path) -> None:
-        """Start ``cmd`` on ``domain_id``."""
+    def __init__(self, cmd: Sequence[str], *, domain_id: int, log_path: str | Path,
+                 profile: bool = True) -> None:
+        """
+        Start ``cmd`` on ``domain_id``.
+
+        ``profile=False`` leaves no Fast DDS profile in its environment, as a user's
+        shell would: the executable must apply its own.
+        """
         self.cmd = list(cmd)
         self.log_path = Path(log_path)
         self._log = open(self.log_path, 'w')
-        self.popen = subprocess.Popen(self.cmd, env=ros_env(domain_id), stdout=self._log,
+        env = ros_env(domain_id)
+        if not profile:
+            for name in PROFILE_VARIABLES:
+                env.pop(name, None)
+        self.popen = subprocess.Popen(self.cmd, env=env, stdout=self._log,
                                       stderr=subprocess.STDOUT, start_new_session=True)
 
     def output(self) -> str:
