@@ -347,3 +347,27 @@ def test_synthesize_writes_images_coco_bag_and_params(tmp_path):
     assert config.frames.camera_to_base_xyz == (0.0, 0.0, 0.8)
     for f in frames:
         assert f.ground_truth['camera_to_base']['xyz'] == [0.0, 0.0, 0.8]
+
+
+def test_synth_refuses_a_non_empty_folder_unless_told_to_overwrite(tmp_path):
+    import subprocess
+    import sys
+
+    from grasp_perception.sim.synth import synthesize
+    out = tmp_path / 'out'
+    synthesize(out, scenes=2, seed=1, bag=True, rate=4.0)
+    (out / 'notes.txt').write_text('mine')
+    run = subprocess.run([sys.executable, '-m', 'grasp_perception.cli', 'synth', '--scenes',
+                          '1', '--out', str(out)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 1 and 'exists and is not empty (use --overwrite' in run.stderr
+    assert 'Traceback' not in run.stderr and len(list((out / 'images').iterdir())) > 0
+    summary = synthesize(out, scenes=1, seed=2, bag=True, rate=4.0, overwrite=True)
+    coco = json.loads((out / 'annotations.json').read_text())
+    # Only the new scene: no stale images, annotations or bag messages of the old run.
+    assert summary['scenes'] == 1 and len(coco['images']) == 1
+    names = {p.name for p in (out / 'images').iterdir()}
+    assert names == {coco['images'][0]['file_name'].split('/')[-1],
+                     coco['images'][0]['depth_file'].split('/')[-1]}
+    from grasp_perception.bag import read_rgbd_frames
+    assert len(list(read_rgbd_frames(summary['bag']))) == 1
+    assert (out / 'notes.txt').read_text() == 'mine'

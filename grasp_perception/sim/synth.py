@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+import shutil
 from typing import Iterator
 
 import cv2
@@ -54,6 +55,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-noise', action='store_true', help='no depth/colour sensor noise')
     parser.add_argument('--no-bag', action='store_true',
                         help='skip the rosbag2; camera and bin then vary per scene')
+    parser.add_argument('--overwrite', action='store_true',
+                        help='replace the scenes of an earlier run in --out (default: a '
+                        'non-empty --out is an error)')
+
+
+#: What :func:`synthesize` writes into its output folder.
+_OUTPUTS = ('images', 'gt', 'bag', 'annotations.json', 'params.yaml')
 
 
 def scene_seed(seed: int, index: int) -> int:
@@ -123,9 +131,13 @@ def _write_scene(out: Path, index: int, scene: Scene) -> dict:
 
 def synthesize(out: str | Path, *, scenes: int, seed: int = 0, difficulty: str = 'mixed',
                rate: float = 2.0, camera_height: float | None = None, noise: bool = True,
-               bag: bool = True, progress: bool = False) -> dict:
+               bag: bool = True, progress: bool = False, overwrite: bool = False) -> dict:
     """
     Generate ``scenes`` scenes into ``out`` (see the module docstring for the layout).
+
+    A non-empty ``out`` raises ValueError unless ``overwrite``, which first removes what
+    a previous run wrote there (``images/``, ``gt/``, ``bag/``, ``annotations.json``,
+    ``params.yaml``) so that old and new scenes never mix; other files are kept.
 
     Returns a summary: ``{'out', 'scenes', 'annotations', 'bag', 'params'}`` (paths
     as strings, ``None`` for what was not written).
@@ -138,6 +150,16 @@ def synthesize(out: str | Path, *, scenes: int, seed: int = 0, difficulty: str =
         raise ValueError(f'rate must be > 0 Hz, got {rate}')
     scene_difficulty(difficulty, 0)
     out = Path(out)
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise ValueError(f'{out} exists and is not empty (use --overwrite to replace '
+                             'the scenes there)')
+        for name in _OUTPUTS:
+            path = out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
     (out / 'images').mkdir(parents=True, exist_ok=True)
     (out / 'gt').mkdir(parents=True, exist_ok=True)
     fixed = bool(bag)
@@ -193,7 +215,7 @@ def main(args: argparse.Namespace) -> int:
     summary = synthesize(args.out, scenes=args.scenes, seed=args.seed,
                          difficulty=args.difficulty, rate=args.rate,
                          camera_height=args.camera_height, noise=not args.no_noise,
-                         bag=not args.no_bag, progress=True)
+                         bag=not args.no_bag, progress=True, overwrite=args.overwrite)
     print(f'wrote {summary["scenes"]} scenes ({summary["annotations"]} instances) to '
           f'{summary["out"]}')
     if summary['bag']:
