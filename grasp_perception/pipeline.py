@@ -146,8 +146,6 @@ class GraspPipeline:
             return GraspCandidate(instance=index, pixel=np.full(2, np.nan),
                                   reason=RejectReason.SMALL_MASK,
                                   detail=f'0 px < {g.min_mask_area_px}')
-        if obj.centroid is None:  # a crop with mask pixels has a centroid
-            raise ValueError(f'instance {index}: object crop has an empty mask')
         unfit = GraspCandidate(instance=index, pixel=obj.to_frame(obj.centroid),
                                mask_area_px=obj.area)
         if obj.area < g.min_mask_area_px:

@@ -81,9 +81,12 @@ class ObjectCrop:
         return int(np.count_nonzero(self.valid))
 
     @cached_property
-    def centroid(self) -> np.ndarray | None:
-        """Return the mask's moment centroid ``(u, v)``, None for an empty mask."""
-        return mask_centroid(self.crop_mask)
+    def centroid(self) -> np.ndarray:
+        """Return the mask's moment centroid ``(u, v)``."""
+        centroid = mask_centroid(self.crop_mask)
+        if centroid is None:  # cut() makes no crop of an empty mask
+            raise ValueError('object crop has an empty mask')
+        return centroid
 
     @cached_property
     def range_m(self) -> float:
@@ -213,10 +216,8 @@ class GraspPixels:
         # A cup that does not seal or is too tilted at the first point (a crease, a
         # step between merged objects, a curved side) may fit elsewhere on the
         # object: other interior points, nearest the centroid first.
-        centroid = self.obj.centroid
-        if centroid is None:
-            raise ValueError('object mask is empty: no centroid to order fallbacks by')
-        others = fallback_grasp_pixels(self.region, centroid=centroid, tried=first.pixel,
+        others = fallback_grasp_pixels(self.region, centroid=self.obj.centroid,
+                                       tried=first.pixel,
                                        min_clearance_px=self.min_clearance_px,
                                        spacing_px=2.0 * self.cup_px,
                                        count=self.grasp.max_attempts - 1)
