@@ -517,15 +517,18 @@ class GraspPerceptionNode(Node):
             return {'error': f'internal error: {type(exc).__name__}: {_clip(exc)}',
                     'reason': 'internal'}
 
+    def _young_enough(self, frame: RawFrame) -> bool:
+        """Whether ``frame`` arrived within ``node.service_max_age_s`` (0: any age)."""
+        max_age = self.config.node.service_max_age_s
+        return max_age == 0 or time.monotonic() - frame.received_mono <= max_age
+
     def _fresh_frame(self) -> RawFrame | dict:
         """Return the newest frame within ``node.service_max_age_s``, or the failure answer."""
         node_cfg = self.config.node
         deadline = time.monotonic() + node_cfg.service_timeout_s
         while True:
             frame = self._slot.newest()
-            age = time.monotonic() - frame.received_mono if frame is not None else np.inf
-            if frame is not None and (node_cfg.service_max_age_s == 0
-                                      or age <= node_cfg.service_max_age_s):
+            if frame is not None and self._young_enough(frame):
                 return frame
             if time.monotonic() >= deadline or self._stop.is_set():
                 break
@@ -536,6 +539,7 @@ class GraspPerceptionNode(Node):
                 f'{self._topic(COLOR_TOPIC)} ({self._counts["color"]} msgs), '
                 f'{self._topic(DEPTH_TOPIC)} ({self._counts["depth"]} msgs), '
                 f'{self._topic(INFO_TOPIC)} ({self._counts["info"]} msgs)')}
+        age = time.monotonic() - frame.received_mono
         return {'reason': 'stale_frame', 'stamp': frame.stamp_ns * 1e-9, 'error': (
             f'the newest frame arrived {age:.1f} s ago, more than node.service_max_age_s='
             f'{node_cfg.service_max_age_s:g} s: is the camera still publishing?')}
@@ -544,9 +548,7 @@ class GraspPerceptionNode(Node):
         frame = self._fresh_frame()
         if isinstance(frame, dict):
             return frame
-        max_age = self.config.node.service_max_age_s
-        running = [f for f in self._results.running().values()
-                   if max_age == 0 or time.monotonic() - f.received_mono <= max_age]
+        running = [f for f in self._results.running().values() if self._young_enough(f)]
         outcome = None
         if running:
             # A frame is being processed now: share its result rather than queue another

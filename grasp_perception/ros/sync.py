@@ -53,10 +53,9 @@ class LatestSlot(Generic[T]):
             self._fresh = False
             return self._item
 
-    def newest(self, timeout: float | None = 0.0) -> T | None:
-        """Return the newest item, taken or not, waiting up to ``timeout`` s for a first."""
+    def newest(self) -> T | None:
+        """Return the newest item, taken or not (None before the first)."""
         with self._cond:
-            self._cond.wait_for(lambda: self._item is not None or self._closed, timeout)
             return self._item
 
     def claim(self, item: T) -> bool:
