@@ -10,18 +10,15 @@ import itertools
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from grasp_perception.ros import conversions as conv
-from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
-from grasp_perception.ros.testing import node_diagnostics, wait_until
+from grasp_perception.ros.testing import CameraPublisher, Client, node_command, Proc
+from grasp_perception.ros.testing import node_diagnostics, private_domain_id, wait_until
 from grasp_perception.sim.scene import generate_scene
 import numpy as np
 import pytest
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image
-from std_msgs.msg import Header
+from sensor_msgs.msg import CameraInfo
 
 DOMAIN = private_domain_id(2)
 POSE = '/grasp_perception_node/grasp_pose'
-FRAME_ID = 'camera_color_optical_frame'
 _stamps = itertools.count(1000)
 
 
@@ -42,38 +39,21 @@ def rig(tmp_path_factory):
     try:
         client.subscribe(POSE, PoseStamped)
         client.subscribe('/diagnostics', DiagnosticArray)
-        qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-        pubs = {name: client.node.create_publisher(kind, topic, qos) for name, kind, topic in (
-            ('color', Image, '/color/image_raw'),
-            ('depth', Image, '/aligned_depth_to_color/image_raw'),
-            ('info', CameraInfo, '/color/camera_info'))}
-        wait_until(lambda: all(p.get_subscription_count() for p in pubs.values()),
-                   timeout=30, what='the node to subscribe', procs=[node])
-        yield client, node, pubs
+        cam = CameraPublisher(client)
+        cam.wait_for_node([node])
+        yield client, node, cam
     finally:
         node.stop()
         client.close()
 
 
 def header(stamp_s):
-    h = Header(frame_id=FRAME_ID)
-    h.stamp.sec, h.stamp.nanosec = int(stamp_s), int(round((stamp_s % 1) * 1e9))
-    return h
-
-
-def send(pubs, color, depth, info):
-    """Publish one frame (camera_info first, like a driver); None skips a message."""
-    if info is not None:
-        pubs['info'].publish(info)
-    pubs['color'].publish(color)
-    pubs['depth'].publish(depth)
+    return CameraPublisher.header(round(stamp_s * 1e9))
 
 
 def good_frame(scene, stamp_s, *, color_encoding='rgb8', depth_encoding='16UC1'):
-    h = header(stamp_s)
-    return (conv.rgb_to_image(scene.rgb, h, encoding=color_encoding),
-            conv.depth_to_image(scene.depth, h, encoding=depth_encoding),
-            conv.intrinsics_to_camera_info(scene.intrinsics, h))
+    return CameraPublisher.frame(scene, round(stamp_s * 1e9), color_encoding=color_encoding,
+                                 depth_encoding=depth_encoding)
 
 
 def pose_for(client, stamp_s):
@@ -92,13 +72,13 @@ def resend_until(rig, make, condition, what, timeout=30.0):
     Sensor-data QoS is best effort, so a single frame may be lost; each retry has a
     new stamp. Returns the stamp that met the condition.
     """
-    client, node, pubs = rig
+    client, node, cam = rig
     tried = []
 
     def attempt():
         stamp = next(_stamps) * 0.1
         tried.append(stamp)
-        send(pubs, *make(stamp))
+        cam.send(*make(stamp))
         try:
             return wait_until(lambda: any(condition(s) for s in tried) and tried,
                               timeout=1.5, what=what, procs=[node])
@@ -129,7 +109,7 @@ def expect_grasp(rig, scene, **encodings):
 
 
 def test_bad_frames_are_diagnosed_and_skipped(rig, scene):
-    client, node, pubs = rig
+    client, node, _ = rig
     h, w = scene.depth.shape
     # 1. No camera_info yet.
     expect_error(rig, lambda s: good_frame(scene, s)[:2] + (None,),

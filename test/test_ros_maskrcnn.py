@@ -21,7 +21,7 @@ from grasp_perception.config import PipelineConfig
 from grasp_perception.pipeline import GraspPipeline
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
 from grasp_perception.ros.testing import node_diagnostics, replay_command, wait_frames_handled
-from grasp_perception.ros.testing import wait_until
+from grasp_perception.ros.testing import parameter_msg, wait_until
 from grasp_perception.segmentation.maskrcnn import build_maskrcnn
 from grasp_perception.sim.synth import synthesize
 from grasp_perception.training.train import train
@@ -198,23 +198,13 @@ def test_corrupt_weights_stop_the_node(data):
 
 def test_segmenter_and_weights_switch_together_in_one_atomic_request(data, client):
     """[segmenter, weights, arch, ...] in one request is judged as a whole, not one by one."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
-
-    def param(name, value):
-        if isinstance(value, str):
-            v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-        elif isinstance(value, int):
-            v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-        else:
-            v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-        return Parameter(name=name, value=v)
 
     node = Proc(node_command('--params-file', str(data['params']), namespace='/switch'),
                 domain_id=DOMAIN, log_path=data['dir'] / 'node_switch.log')
     ns = '/switch/grasp_perception_node'
     try:
-        params = [param(k, v) for k, v in maskrcnn_settings(data['weights']).items()]
+        params = [parameter_msg(k, v) for k, v in maskrcnn_settings(data['weights']).items()]
         atomic = client.node.create_client(SetParametersAtomically,
                                            f'{ns}/set_parameters_atomically')
         single = client.node.create_client(SetParameters, f'{ns}/set_parameters')

@@ -20,11 +20,11 @@ from grasp_perception.camera import RigidTransform
 from grasp_perception.config import leaf_specs, params_yaml, PipelineConfig
 from grasp_perception.ros.testing import Client, node_command, private_domain_id, Proc
 from grasp_perception.ros.testing import node_diagnostics, replay_command, wait_frames_handled
-from grasp_perception.ros.testing import wait_until
+from grasp_perception.ros.testing import parameter_msg, wait_until
 from grasp_perception.sim.scene import generate_scene
 import numpy as np
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters
 from rcl_interfaces.srv import SetParameters
 from sensor_msgs.msg import CameraInfo, Image
@@ -210,21 +210,6 @@ def test_replayed_bag_gives_true_grasps_and_the_service_agrees(data, offline, cl
     assert 'Traceback' not in node.output()
 
 
-def _param(name, value):
-    if isinstance(value, bool):
-        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    elif isinstance(value, int):
-        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    elif isinstance(value, float):
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    elif isinstance(value, str):
-        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    else:
-        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
-                           double_array_value=[float(x) for x in value])
-    return Parameter(name=name, value=v)
-
-
 def test_remaps_on_demand_mode_and_parameters(data, offline, client):
     """Remapped inputs, on-demand mode, camera-frame output, parameter validation."""
     ns = '/grasp_perception_node'
@@ -281,7 +266,7 @@ def test_remaps_on_demand_mode_and_parameters(data, offline, client):
 
         def set_one(name, value):
             return client.call(set_client, SetParameters.Request(
-                parameters=[_param(name, value)])).results[0]
+                parameters=[parameter_msg(name, value)])).results[0]
 
         def get(name):
             value = client.call(get_client, GetParameters.Request(names=[name])).values[0]

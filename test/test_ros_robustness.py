@@ -17,11 +17,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from grasp_perception.ros.testing import CameraPublisher, Client, FRAME_FATES, node_command
 from grasp_perception.ros.testing import node_diagnostics, node_status, private_domain_id
-from grasp_perception.ros.testing import Proc, wait_until
+from grasp_perception.ros.testing import parameter_msg, Proc, wait_until
 from grasp_perception.sim.scene import generate_scene
 import numpy as np
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from std_srvs.srv import Trigger
 
@@ -204,14 +203,6 @@ def test_log_lines_stay_few_and_short_under_made_up_encodings(tmp_path, client, 
     assert all(len(ln) < 400 for ln in lines)
 
 
-def _param(name, value):
-    if isinstance(value, str):
-        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
-    else:
-        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    return Parameter(name=name, value=v)
-
-
 def test_parameter_mistakes_are_named(tmp_path, client):
     params = tmp_path / 'typo.yaml'
     params.write_text('/**:\n  ros__parameters:\n    grasp:\n      knn_kk: 30\n'
@@ -222,11 +213,11 @@ def test_parameter_mistakes_are_named(tmp_path, client):
             SetParameters, '/typo/grasp_perception_node/set_parameters')
         assert set_client.wait_for_service(timeout_sec=30)
         result = client.call(set_client, SetParameters.Request(
-            parameters=[_param('grasp.knn_kk', 30)])).results[0]
+            parameters=[parameter_msg('grasp.knn_kk', 30)])).results[0]
         assert not result.successful
         assert result.reason == 'unknown parameter grasp.knn_kk (did you mean grasp.knn_k?)'
         result = client.call(set_client, SetParameters.Request(
-            parameters=[_param('segmentation.segmenter', 'maskrcnn')])).results[0]
+            parameters=[parameter_msg('segmentation.segmenter', 'maskrcnn')])).results[0]
         assert not result.successful and 'set_parameters_atomically' in result.reason
     finally:
         node.stop()

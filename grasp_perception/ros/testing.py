@@ -209,6 +209,24 @@ def wait_until(predicate: Callable[[], Any], *, timeout: float, what: str,
         time.sleep(interval)
 
 
+def parameter_msg(name: str, value: Any) -> Any:
+    """Return an ``rcl_interfaces/Parameter`` of a bool, int, float, str or list of numbers."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+
+    if isinstance(value, bool):
+        v = ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    elif isinstance(value, int):
+        v = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    elif isinstance(value, float):
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    elif isinstance(value, str):
+        v = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    else:
+        v = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
+                           double_array_value=[float(x) for x in value])
+    return Parameter(name=name, value=v)
+
+
 def node_status(client: 'Client', name: str = 'grasp_perception_node') -> Any:
     """
     Return the node's newest /diagnostics DiagnosticStatus, or None.
